@@ -1,0 +1,29 @@
+"""Geometry: one 3D box convention, projection, overlaps, ground plane.
+
+Everything here is a pure function on numpy arrays (float64). See
+:mod:`tlnet.geometry.boxes` for the box layout ``(x, y, z, h, w, l, ry)`` and the
+corner order, and ``docs/conventions.md`` for the whole convention.
+"""
+
+from .boxes import (
+    BOX_FIELDS,
+    alpha_from_ry,
+    as_boxes,
+    bev_axis_aligned,
+    bev_corners,
+    box3d_corners,
+    boxes_from_corners,
+    gravity_center,
+    ry_from_alpha,
+    wrap_angle,
+)
+from .camera import NEAR_Z, disparity, project_box3d_to_2d, project_points, stereo_baseline
+from .iou import iou_2d, iou_3d, iou_bev
+from .plane import DEFAULT_PLANE, height_above_plane, normalize_plane, plane_y
+
+__all__ = [
+    "BOX_FIELDS", "DEFAULT_PLANE", "NEAR_Z", "alpha_from_ry", "as_boxes", "bev_axis_aligned",
+    "bev_corners", "box3d_corners", "boxes_from_corners", "disparity", "gravity_center",
+    "height_above_plane", "iou_2d", "iou_3d", "iou_bev", "normalize_plane", "plane_y",
+    "project_box3d_to_2d", "project_points", "ry_from_alpha", "stereo_baseline", "wrap_angle",
+]

@@ -1,0 +1,119 @@
+"""Pinhole projection with KITTI's 3x4 rectified projection matrices.
+
+``P2`` (left colour camera) and ``P3`` (right colour camera) map points of the
+rectified reference frame (see :mod:`tlnet.geometry.boxes`) to pixels::
+
+    [u*s, v*s, s]^T = P @ [x, y, z, 1]^T
+
+Both share the focal length ``f = P[0, 0]`` and principal point; they differ in
+``P[0, 3] = -f * t_x`` where ``t_x`` is the camera's x offset from camera 0. Hence the
+stereo baseline ``b = (P2[0, 3] - P3[0, 3]) / f`` (0.533 m on KITTI frame 000107) and a
+point at depth z appears ``d = f * b / z`` pixels further right in the left image than
+in the right image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .boxes import box3d_corners
+
+# Depth below which a point counts as behind (or on) the camera plane. Projections of
+# such points are meaningless, so box projection clips 3D edges at this plane first.
+NEAR_Z = 0.1
+
+# The 12 edges of a box in the corner order of box3d_corners.
+BOX_EDGES = np.array(
+    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]]
+)
+
+
+def project_points(points, P, return_depth: bool = False):
+    """Project 3D points with a 3x4 projection matrix.
+
+    Args:
+        points: (..., 3) points in the rectified camera frame (metres).
+        P: (3, 4) projection matrix (e.g. P2 or P3).
+        return_depth: also return the depth ``s`` (z for KITTI's P matrices).
+
+    Returns:
+        (..., 2) pixel coordinates (u, v); ``(uv, depth)`` with ``return_depth``.
+        Points with depth <= 0 get NaN pixels: they have no image. Callers that need
+        boxes partly behind the camera use :func:`project_box3d_to_2d`, which clips
+        first.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    hom = pts @ P[:, :3].T + P[:, 3]
+    depth = hom[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = hom[..., :2] / depth[..., None]
+    uv = np.where((depth > 0)[..., None], uv, np.nan)
+    return (uv, depth) if return_depth else uv
+
+
+def stereo_baseline(P2, P3) -> float:
+    """Baseline in metres between the cameras of P2 and P3: (P2[0,3] - P3[0,3]) / P2[0,0]."""
+    P2 = np.asarray(P2, dtype=np.float64)
+    P3 = np.asarray(P3, dtype=np.float64)
+    return float((P2[0, 3] - P3[0, 3]) / P2[0, 0])
+
+
+def disparity(z, P2, P3):
+    """Horizontal disparity d = f * b / z (pixels) of points at depth z."""
+    return np.asarray(P2)[0, 0] * stereo_baseline(P2, P3) / np.asarray(z, dtype=np.float64)
+
+
+def project_box3d_to_2d(boxes, P, image_size=None):
+    """2D boxes of projected 3D boxes, optionally clipped to the image.
+
+    The box is first intersected with the half-space ``z >= NEAR_Z`` (corners in
+    front, plus the points where box edges cross that plane), so boxes partly behind
+    the camera get their true visible extent; boxes entirely behind get NaN.
+
+    Args:
+        boxes: (N, 7) 3D boxes.
+        P: (3, 4) projection matrix.
+        image_size: ``(width, height)`` in pixels, or None for no clipping.
+
+    Returns:
+        ``(box2d, truncation)``: (N, 4) ``(x1, y1, x2, y2)`` pixel boxes (clipped to
+        ``[0, width-1] x [0, height-1]`` when ``image_size`` is given) and (N,) the
+        truncated fraction ``1 - area(clipped) / area(unclipped)`` (0 without
+        ``image_size``; 1 for boxes entirely outside the image).
+    """
+    corners = box3d_corners(boxes)  # (N, 8, 3)
+    n = corners.shape[0]
+    if n == 0:
+        return np.zeros((0, 4)), np.zeros(0)
+    p0 = corners[:, BOX_EDGES[:, 0]]  # (N, 12, 3)
+    p1 = corners[:, BOX_EDGES[:, 1]]
+    z0, z1 = p0[..., 2], p1[..., 2]
+    crosses = (z0 - NEAR_Z) * (z1 - NEAR_Z) < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(crosses, (NEAR_Z - z0) / (z1 - z0), 0.0)
+    cut = p0 + t[..., None] * (p1 - p0)
+    cand = np.concatenate([corners, cut], axis=1)  # (N, 20, 3)
+    valid = np.concatenate([corners[..., 2] >= NEAR_Z, crosses], axis=1)
+    uv = project_points(cand, P)
+    big = np.where(valid[..., None], uv, np.nan)
+    any_valid = valid.any(axis=1)
+    box = np.full((n, 4), np.nan)
+    if any_valid.any():
+        sel = big[any_valid]
+        box[any_valid, 0:2] = np.nanmin(sel, axis=1)
+        box[any_valid, 2:4] = np.nanmax(sel, axis=1)
+    trunc = np.zeros(n)
+    if image_size is None:
+        return box, trunc
+    width, height = image_size
+    clipped = box.copy()
+    clipped[:, [0, 2]] = np.clip(box[:, [0, 2]], 0, width - 1)
+    clipped[:, [1, 3]] = np.clip(box[:, [1, 3]], 0, height - 1)
+    full_area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])
+    clip_area = (clipped[:, 2] - clipped[:, 0]) * (clipped[:, 3] - clipped[:, 1])
+    outside = (box[:, 2] < 0) | (box[:, 0] > width - 1) | (box[:, 3] < 0) | (box[:, 1] > height - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        trunc = np.where(full_area > 0, 1.0 - clip_area / full_area, 1.0)
+    trunc = np.where(outside | ~any_valid, 1.0, np.clip(trunc, 0.0, 1.0))
+    return clipped, trunc
