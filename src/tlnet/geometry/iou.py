@@ -129,8 +129,10 @@ def _overlaps(boxes_a, boxes_b, aligned, use_height):
         bottom = np.minimum(a[ia, 1], b[ib, 1])
         overlap_h = np.maximum(0.0, bottom - top)
         inter = inter * overlap_h
-        area_a = area_a * a[ia, 3]
-        area_b = area_b * b[ib, 3]
+        # heights as bottom - top, computed exactly like overlap_h, so that a box
+        # compared with itself gives bit-identical volumes (IoU exactly 1)
+        area_a = area_a * (a[ia, 1] - (a[ia, 1] - a[ia, 3]))
+        area_b = area_b * (b[ib, 1] - (b[ib, 1] - b[ib, 3]))
     union = area_a + area_b - inter
     with np.errstate(divide="ignore", invalid="ignore"):
         val = np.where(union > 0, inter / union, 0.0)
