@@ -1,0 +1,25 @@
+"""``tlnet infer``: KITTI result files for every frame of a split."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("infer", help="run a trained checkpoint on a split and write KITTI result files",
+                       description="Writes OUT/<frame>.txt (16 fields, score last) for every frame of the split, "
+                                   "empty files for frames without detections; then `tlnet eval` reads OUT.")
+    p.add_argument("--checkpoint", required=True, help="a .pt file written by tlnet train (mono or stereo)")
+    p.add_argument("--data", required=True, help="dataset root (KITTI layout)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--out", required=True, help="result folder")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..inference import run_inference
+
+    res = run_inference(args.checkpoint, args.data, args.split, args.out, args.device, not args.no_progress)
+    print(f"{res['mode']} checkpoint: {res['detections']} detections in {res['frames']} frames, "
+          f"{res['seconds_per_frame'] * 1000:.0f} ms/frame -> {args.out}")
+    return 0

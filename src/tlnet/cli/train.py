@@ -1,0 +1,38 @@
+"""``tlnet train``: staged training of the monocular baseline or TLNet stereo."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train a mono or stereo detector with the paper's staged schedule",
+                       description="Stages: objectness only, + 3D RPN, + refinement (Adam), then SGD fine-tuning. "
+                                   "Checkpoints (atomic) go to RUN/last.pt every train.checkpoint_every iterations "
+                                   "and RUN/final.pt at the end; --resume continues exactly.")
+    p.add_argument("--data", required=True, help="dataset root (KITTI layout)")
+    p.add_argument("--split", default="train", help="training split (default: train)")
+    p.add_argument("--val-split", default=None, help="split for validation AP (e.g. val); none by default")
+    p.add_argument("--mode", choices=("mono", "stereo"), default="stereo")
+    p.add_argument("--preset", default="cpu", help="configuration preset: paper, cpu, tiny (default: cpu)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+    p.add_argument("--max-iterations", type=int, default=None, help="stop after this many iterations (schedule unchanged)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..config import make_config
+    from ..training import train
+
+    cfg = make_config(args.preset, args.overrides, mode=args.mode)
+    if not args.resume:
+        print("resolved config:\n" + cfg.to_json())
+    res = train(cfg, args.data, args.split, args.out, resume=args.resume, val_split=args.val_split,
+                progress=not args.no_progress, max_iterations=args.max_iterations)
+    print(f"trained {res['iterations']} iterations in {res['seconds']:.0f} s "
+          f"({res['iterations_per_second']:.2f} it/s); checkpoint: {args.out}/last.pt")
+    for row in res["val"]:
+        print("validation: " + ", ".join(f"{k} {v}" for k, v in row.items()))
+    return 0

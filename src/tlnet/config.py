@@ -1,0 +1,245 @@
+"""Typed configuration with named presets, command-line overrides and strict keys.
+
+A configuration is a :class:`Config` of nested frozen-free dataclasses
+(``model``, ``train``). Presets are functions returning a full Config:
+
+* ``paper``: the paper's setup (VGG-16 widths, 384x1248 input, K = 1024,
+  20k/40k/60k/20k iterations, Adam 1e-4 then SGD, L2 5e-3) — a GPU job;
+* ``cpu``: reduced widths, resolution and iterations so that the whole staged schedule
+  runs in under 30 minutes on a 2-core CPU;
+* ``tiny``: a few-second configuration for tests.
+
+Overrides are ``section.key=value`` strings (``--set train.lr=3e-4``); unknown keys raise
+:class:`TLNetError` listing the valid ones, and values are parsed to the field's type.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+from .errors import TLNetError
+
+
+@dataclass
+class ModelConfig:
+    mode: str = "stereo"  # "mono" (left image only) or "stereo" (TLNet)
+    # -- backbone: VGG-16 without FC; widths of conv1..conv5, convs per block
+    widths: tuple = (64, 128, 256, 512, 512)
+    convs_per_block: tuple = (2, 2, 3, 3, 3)
+    batchnorm: bool = False  # True: the official code's BN variant
+    pyramid_channels: int = 32  # channels of the full-resolution feature map (RoI stages)
+    rpn_channels: int = 4  # 1x1 bottleneck before the RPN RoIAlign (paper: 4)
+    image_height: int = 384
+    image_width: int = 1248
+    pixel_mean: tuple = (92.8403, 97.7996, 93.5843)  # RGB, subtracted from 0..255 pixels
+    # -- front-view objectness (pool5 grid)
+    objectness_rule: str = "paper"  # "paper": dist to projected 3D centre < radius*cell; "official": central 2D-box region
+    objectness_radius: float = 1.8  # in cell widths (paper rule)
+    objectness_box_fraction: float = 0.25  # half-extent of the central region (official rule)
+    objectness_threshold: float = 0.3  # keep anchors whose cell probability passes it
+    objectness_fallback: float = 0.01  # threshold used when no anchor passes
+    # -- 3D anchors on the ground plane
+    classes: tuple = ("Car",)
+    anchor_stride: float = 0.25
+    anchor_depth: tuple = (0.0, 70.0)
+    anchor_lateral: tuple = (-40.0, 40.0)  # x range before the frustum test
+    anchor_min_depth: float = 1.0  # anchors nearer than this (centre depth) are dropped
+    anchor_size: tuple = (1.53, 1.63, 3.88)  # (h, w, l) class mean; recomputed from the training labels
+    max_anchors: int = 20000  # cap after the objectness filter (highest probability first)
+    # -- RPN
+    rpn_roi_size: int = 5
+    rpn_fc: int = 256
+    rpn_pos_iou: float = 0.5  # BEV IoU (axis-aligned, GT ortho-rotated) for positives
+    rpn_neg_iou: float = 0.4  # and below this for negatives
+    rpn_batch: int = 512
+    rpn_pos_fraction: float = 0.5
+    rpn_nms_iou: float = 0.8
+    rpn_topk: int = 1024  # K proposals, training and inference (paper)
+    # -- refinement
+    refine_roi_size: int = 7
+    refine_fc: int = 2048
+    refine_fc_layers: int = 3
+    refine_pos_iou: float = 0.6
+    refine_neg_iou: float = 0.5
+    refine_batch: int = 1024
+    refine_pos_fraction: float = 0.5
+    add_gt_proposals: bool = True  # training: ground truths join the proposals
+    orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
+    final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
+    final_topk: int = 100
+    score_threshold: float = 0.05
+    dropout: float = 0.5
+    # -- TLNet stereo fusion
+    fusion_rpn: str = "reweight"  # "reweight" | "add" | "concat"
+    fusion_refine: str = "reweight"
+    coherence: str = "cosine"  # "cosine" (paper) | "official" (mean-centred, clamped at 0)
+
+
+@dataclass
+class TrainConfig:
+    stage_iters: tuple = (20000, 40000, 60000, 20000)  # objectness, +RPN, +refinement, SGD
+    lr: float = 1e-4
+    sgd_lr: float = 1e-4
+    sgd_momentum: float = 0.9
+    weight_decay: float = 5e-3  # L2 on all parameters (paper)
+    grad_clip: float = 0.0  # per-tensor norm clip (official: 1.0); 0 disables
+    seed: int = 0
+    checkpoint_every: int = 2000
+    log_every: int = 20
+    val_every: int = 0  # 0: only at the end
+    val_frames: int = 200
+    skip_empty: bool = True  # skip frames without ground-truth objects of the classes (official)
+    device: str = "auto"  # "auto": CUDA when present
+    threads: int = 0  # torch CPU threads, 0: default
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    preset: str = "paper"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+
+def _paper() -> Config:
+    return Config(preset="paper")
+
+
+def _cpu() -> Config:
+    c = Config(preset="cpu")
+    m = c.model
+    m.widths = (16, 32, 64, 96, 96)
+    m.convs_per_block = (1, 1, 2, 2, 2)
+    m.batchnorm = True
+    m.pyramid_channels = 16
+    m.image_height, m.image_width = 128, 416
+    m.rpn_topk = 256
+    m.rpn_fc = 128
+    m.refine_fc = 256
+    m.refine_fc_layers = 2
+    m.refine_batch = 256
+    m.rpn_batch = 256
+    m.max_anchors = 8000
+    t = c.train
+    t.stage_iters = (400, 800, 2000, 400)
+    t.lr = 1e-3
+    t.sgd_lr = 1e-3
+    t.weight_decay = 1e-5
+    t.checkpoint_every = 500
+    t.val_frames = 100
+    return c
+
+
+def _tiny() -> Config:
+    c = _cpu()
+    c.preset = "tiny"
+    m = c.model
+    m.widths = (8, 8, 16, 16, 16)
+    m.convs_per_block = (1, 1, 1, 1, 1)
+    m.pyramid_channels = 8
+    m.image_height, m.image_width = 64, 192
+    m.rpn_topk = 64
+    m.rpn_fc = 32
+    m.refine_fc = 32
+    m.refine_batch = 64
+    m.rpn_batch = 64
+    m.max_anchors = 2000
+    c.train.stage_iters = (2, 2, 2, 2)
+    c.train.checkpoint_every = 4
+    c.train.log_every = 1
+    c.train.val_frames = 4
+    return c
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def make_config(preset: str = "cpu", overrides=(), mode: str | None = None) -> Config:
+    """Build a Config from a preset name, then apply ``section.key=value`` overrides."""
+    if preset not in PRESETS:
+        raise TLNetError(f"unknown preset '{preset}' (valid: {', '.join(PRESETS)})")
+    cfg = PRESETS[preset]()
+    if mode is not None:
+        apply_override(cfg, f"model.mode={mode}")
+    for item in overrides:
+        apply_override(cfg, item)
+    validate(cfg)
+    return cfg
+
+
+def _parse(text: str, current, name: str):
+    try:
+        if isinstance(current, bool):
+            low = text.lower()
+            if low not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError
+            return low in ("true", "1", "yes")
+        if isinstance(current, int):
+            return int(text)
+        if isinstance(current, float):
+            return float(text)
+        if isinstance(current, tuple):
+            parts = [p for p in text.replace("(", "").replace(")", "").split(",") if p.strip()]
+            kind = type(current[0]) if current else str
+            return tuple(kind(p.strip()) if kind is not str else p.strip() for p in parts)
+        return text
+    except ValueError:
+        raise TLNetError(f"bad value {text!r} for {name} (expected {type(current).__name__})") from None
+
+
+def apply_override(cfg: Config, item: str) -> None:
+    """Apply one ``section.key=value`` override in place; unknown keys are rejected."""
+    if "=" not in item:
+        raise TLNetError(f"override {item!r} is not of the form section.key=value")
+    key, value = item.split("=", 1)
+    key = key.strip()
+    sections = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name))}
+    valid = [f"{s}.{f.name}" for s, obj in sections.items() for f in dataclasses.fields(obj)]
+    if "." not in key or key.split(".", 1)[0] not in sections:
+        raise TLNetError(f"unknown config key '{key}' (valid: {', '.join(valid)})")
+    sec, name = key.split(".", 1)
+    obj = sections[sec]
+    if name not in {f.name for f in dataclasses.fields(obj)}:
+        raise TLNetError(f"unknown config key '{key}' (valid: {', '.join(valid)})")
+    setattr(obj, name, _parse(value.strip(), getattr(obj, name), key))
+
+
+def validate(cfg: Config) -> None:
+    m = cfg.model
+    choices = {
+        "model.mode": (m.mode, ("mono", "stereo")),
+        "model.objectness_rule": (m.objectness_rule, ("paper", "official")),
+        "model.orientation": (m.orientation, ("local", "global")),
+        "model.fusion_rpn": (m.fusion_rpn, ("reweight", "add", "concat")),
+        "model.fusion_refine": (m.fusion_refine, ("reweight", "add", "concat")),
+        "model.coherence": (m.coherence, ("cosine", "official")),
+    }
+    for key, (val, allowed) in choices.items():
+        if val not in allowed:
+            raise TLNetError(f"{key} must be one of {', '.join(allowed)}, got '{val}'")
+    if len(m.widths) != 5 or len(m.convs_per_block) != 5:
+        raise TLNetError("model.widths and model.convs_per_block need 5 entries (conv1..conv5)")
+    if m.image_height % 32 or m.image_width % 32:
+        raise TLNetError(f"model.image_height/width must be multiples of 32, got {m.image_height}x{m.image_width}")
+    if len(cfg.train.stage_iters) != 4:
+        raise TLNetError("train.stage_iters needs 4 entries (objectness, rpn, refinement, sgd)")
+
+
+def config_from_dict(d: dict) -> Config:
+    """Rebuild a Config saved with :meth:`Config.to_dict` (e.g. from a checkpoint)."""
+    def build(cls, values):
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name in values:
+                v = values[f.name]
+                kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+        return cls(**kwargs)
+    return Config(model=build(ModelConfig, d.get("model", {})), train=build(TrainConfig, d.get("train", {})),
+                  preset=d.get("preset", "custom"))

@@ -1,0 +1,84 @@
+"""Inference: checkpoints -> detections -> KITTI result files.
+
+Result lines follow the KITTI format with 16 fields: the 2D box is the projection of
+the 3D box clipped to the image, alpha the real observation angle, truncated and
+occluded are written as -1 (the evaluator ignores them). Detections whose projection
+lies entirely outside the image are dropped (the devkit's rule for result files).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import config_from_dict
+from .data.dataset import KittiDataset
+from .data.kitti import Objects, write_labels
+from .errors import TLNetError
+from .geometry import alpha_from_ry, project_box3d_to_2d
+from .model.detector import TLNet, make_input
+
+
+def load_model(checkpoint, device: str = "auto"):
+    """(model in eval mode, Config) from a training checkpoint (mono or stereo)."""
+    from .training import load_checkpoint_file, resolve_device
+
+    state = load_checkpoint_file(checkpoint)
+    cfg = config_from_dict(state["config"])
+    model = TLNet(cfg.model)
+    model.load_state_dict(state["model"])
+    model.to(resolve_device(device)).eval()
+    return model, cfg
+
+
+def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls: str) -> Objects:
+    """KITTI result :class:`Objects` of predicted 3D boxes in one image."""
+    if len(boxes) and not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
+        raise TLNetError("the model produced NaN or infinite boxes or scores")
+    box2d, trunc = project_box3d_to_2d(boxes, P2, image_size)
+    visible = np.isfinite(box2d).all(axis=1) & (trunc < 1.0) & (box2d[:, 2] > box2d[:, 0]) & (box2d[:, 3] > box2d[:, 1])
+    boxes, scores, box2d = boxes[visible], scores[visible], box2d[visible]
+    n = len(boxes)
+    return Objects(types=[cls] * n, truncated=np.full(n, -1.0), occluded=np.full(n, -1, dtype=np.int64),
+                   alpha=alpha_from_ry(boxes[:, 6], boxes[:, 0], boxes[:, 2]), box2d=box2d, boxes=boxes,
+                   score=scores)
+
+
+def predict_frame(model, frame) -> Objects:
+    inp = make_input(frame, model.cfg)
+    out = model.predict(inp)
+    return to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, model.cfg.classes[0])
+
+
+def predict_dataset(model, ds: KittiDataset, progress: bool = True):
+    """Yield (frame_id, Objects) for every frame of ``ds``."""
+    from tqdm import tqdm
+
+    was_training = model.training
+    model.eval()
+    try:
+        for i in tqdm(range(len(ds)), desc="infer", unit="frame", disable=not progress, dynamic_ncols=True):
+            frame = ds[i]
+            yield frame.frame_id, predict_frame(model, frame)
+    finally:
+        model.train(was_training)
+
+
+def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "auto", progress: bool = True) -> dict:
+    """Write one KITTI result file per frame of the split (empty when nothing is detected)."""
+    model, cfg = load_model(checkpoint, device)
+    ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo", with_labels=False)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    n_det = 0
+    with torch.inference_mode():
+        for fid, objects in predict_dataset(model, ds, progress):
+            write_labels(out / f"{fid}.txt", objects)
+            n_det += len(objects)
+    seconds = time.time() - t0
+    return {"frames": len(ds), "detections": n_det, "seconds": seconds, "seconds_per_frame": seconds / max(len(ds), 1),
+            "mode": cfg.model.mode}

@@ -1,0 +1,69 @@
+"""VGG-16-style backbone (no FC layers) with a feature-pyramid decoder.
+
+One instance serves both images in stereo mode: left and right go through it as a
+batch of 2 (shared weights, and BatchNorm statistics over both views).
+
+Outputs for an input of H x W (multiples of 32):
+
+* ``pool5``: (B, C5, H/32, W/32) — feeds the front-view objectness head;
+* ``features``: (B, pyramid_channels, H, W) — conv4 upsampled back to the input
+  resolution through transposed convolutions fused with conv3, conv2, conv1
+  (the paper's "feature pyramid from conv4"); the RoI stages crop from it.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _conv(cin, cout, bn):
+    layers = [nn.Conv2d(cin, cout, 3, padding=1, bias=not bn)]
+    if bn:
+        layers.append(nn.BatchNorm2d(cout))
+    layers.append(nn.ReLU(inplace=True))
+    return layers
+
+
+class VGGPyramid(nn.Module):
+    def __init__(self, widths=(64, 128, 256, 512, 512), convs_per_block=(2, 2, 3, 3, 3), batchnorm=False,
+                 pyramid_channels=32):
+        super().__init__()
+        self.blocks = nn.ModuleList()
+        cin = 3
+        for width, n in zip(widths, convs_per_block):
+            layers = []
+            for _ in range(n):
+                layers += _conv(cin, width, batchnorm)
+                cin = width
+            self.blocks.append(nn.Sequential(*layers))
+        self.pool = nn.MaxPool2d(2, 2)
+        w1, w2, w3, w4, _ = widths
+        p = pyramid_channels
+        # decoder: conv4 (1/8) -> 1/4 (+conv3) -> 1/2 (+conv2) -> 1/1 (+conv1)
+        self.up3 = nn.ConvTranspose2d(w4, 2 * p, 3, stride=2, padding=1, output_padding=1)
+        self.fuse3 = nn.Sequential(*_conv(w3 + 2 * p, 2 * p, batchnorm))
+        self.up2 = nn.ConvTranspose2d(2 * p, p, 3, stride=2, padding=1, output_padding=1)
+        self.fuse2 = nn.Sequential(*_conv(w2 + p, p, batchnorm))
+        self.up1 = nn.ConvTranspose2d(p, p, 3, stride=2, padding=1, output_padding=1)
+        self.fuse1 = nn.Sequential(*_conv(w1 + p, p, batchnorm))
+        self.out_channels = p
+        self.pool5_channels = widths[4]
+        for mod in self.modules():
+            if isinstance(mod, (nn.Conv2d, nn.ConvTranspose2d)):
+                nn.init.xavier_uniform_(mod.weight)  # paper: Xavier, no pretrained weights
+                if mod.bias is not None:
+                    nn.init.zeros_(mod.bias)
+
+    def forward(self, images: torch.Tensor):
+        """images: (B, 3, H, W) mean-subtracted. Returns (pool5, features)."""
+        c1 = self.blocks[0](images)
+        c2 = self.blocks[1](self.pool(c1))
+        c3 = self.blocks[2](self.pool(c2))
+        c4 = self.blocks[3](self.pool(c3))
+        c5 = self.blocks[4](self.pool(c4))
+        pool5 = self.pool(c5)
+        x = self.fuse3(torch.cat([c3, torch.relu(self.up3(c4))], 1))
+        x = self.fuse2(torch.cat([c2, torch.relu(self.up2(x))], 1))
+        x = self.fuse1(torch.cat([c1, torch.relu(self.up1(x))], 1))
+        return pool5, x

@@ -1,0 +1,64 @@
+"""TLNet's left/right coherence reweighting, and the fusion ablations.
+
+For an RoI pair cropped from the left and right feature maps at the projections of the
+same 3D anchor, channel i gets the coherence score (paper, Eq. 1)::
+
+    s_i = cos(F_l_i, F_r_i) = <F_l_i, F_r_i> / (||F_l_i|| * ||F_r_i||)
+
+over the flattened H x W RoI map, and the fused feature is ``s_i F_l_i + s_i F_r_i``
+(Eq. 2 followed by element-wise addition). The score is a function of the features
+only: reweighting adds no parameters.
+
+Conventions:
+
+* A channel that is all zero in either view carries no evidence of agreement, so its
+  score is defined as 0 (the fused channel is then 0 too).
+* ``variant="official"`` reproduces the official code: each channel is mean-centred
+  over the RoI before the cosine (a Pearson correlation) and the score is clamped at 0.
+"""
+
+from __future__ import annotations
+
+import torch
+
+FUSIONS = ("reweight", "add", "concat")
+
+
+def coherence_scores(left: torch.Tensor, right: torch.Tensor, variant: str = "cosine", eps: float = 1e-12):
+    """Per-channel coherence of RoI pairs.
+
+    Args:
+        left, right: (K, C, H, W) RoI features of the same K anchors in the two views.
+        variant: "cosine" (paper) or "official" (mean-centred, clamped at 0).
+
+    Returns:
+        (K, C) scores in [-1, 1] ([0, 1] for non-negative features or "official").
+    """
+    a = left.flatten(2)
+    b = right.flatten(2)
+    if variant == "official":
+        a = a - a.mean(dim=2, keepdim=True)
+        b = b - b.mean(dim=2, keepdim=True)
+    elif variant != "cosine":
+        raise ValueError(f"unknown coherence variant {variant!r}")
+    dot = (a * b).sum(dim=2)
+    norm = a.norm(dim=2) * b.norm(dim=2)
+    s = torch.where(norm > eps, dot / norm.clamp_min(eps), torch.zeros_like(dot))
+    return s.clamp_min(0.0) if variant == "official" else s
+
+
+def fuse(left: torch.Tensor, right: torch.Tensor, method: str = "reweight", variant: str = "cosine"):
+    """Fuse RoI pairs (K, C, H, W): "reweight" (TLNet), "add", or "concat" (-> 2C channels)."""
+    if method == "reweight":
+        s = coherence_scores(left, right, variant)[:, :, None, None]
+        return s * left + s * right
+    if method == "add":
+        return left + right
+    if method == "concat":
+        return torch.cat([left, right], dim=1)
+    raise ValueError(f"unknown fusion {method!r} (valid: {', '.join(FUSIONS)})")
+
+
+def fused_channels(channels: int, method: str) -> int:
+    """Channels after :func:`fuse`."""
+    return 2 * channels if method == "concat" else channels

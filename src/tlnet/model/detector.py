@@ -1,0 +1,295 @@
+"""The detector: backbone -> front-view objectness -> 3D anchors -> 3D RPN -> refinement.
+
+``TLNet(cfg)`` is the monocular baseline when ``cfg.mode == "mono"`` and TLNet when
+``"stereo"``: the only difference is that stereo runs both images through the shared
+backbone (one batch of 2), crops every anchor/proposal RoI from both views (projected
+with P2 and P3) and fuses each pair with :func:`tlnet.model.coherence.fuse` before the
+heads. Everything else — targets, losses, decoding — is shared.
+
+Geometry and target assignment run in numpy (float64) on the CPU; only the CNN and
+the heads run on the model's device.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchvision.ops import nms, roi_align
+
+from ..config import ModelConfig
+from ..geometry import project_box3d_to_2d
+from .anchors import (
+    anchor_grid, bev_extents, centre_cells, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors,
+    from_axis_aligned, iou_bev_axis_aligned, objectness_targets, to_axis_aligned,
+)
+from .backbone import VGGPyramid
+from .coherence import fuse, fused_channels
+from .heads import RefineHead, RPNHead
+
+CELL = 32  # pool5 stride in input pixels
+
+# Loss weights (the official code weights the RPN regression by 5; the refinement
+# terms are kept at comparable scale).
+RPN_REG_WEIGHT = 5.0
+REFINE_BOX_WEIGHT = 2.0
+REFINE_ORI_WEIGHT = 1.0
+SMOOTH_L1_BETA = 0.1
+
+
+@dataclass
+class FrameInput:
+    """One preprocessed frame.
+
+    images: (1, 3, H_in, W_in) left, or (2, 3, H_in, W_in) left+right, mean-subtracted.
+    P2, P3: (3, 4) projections in original-image pixels (P3 None in mono).
+    image_size: (width, height) of the original left image.
+    plane: (4,) ground plane. gt_boxes: (G, 7) boxes of the detected classes; gt_box2d: (G, 4).
+    """
+
+    images: torch.Tensor
+    P2: np.ndarray
+    P3: np.ndarray | None
+    image_size: tuple
+    plane: np.ndarray
+    gt_boxes: np.ndarray
+    gt_box2d: np.ndarray
+    frame_id: str = ""
+
+
+def preprocess(image: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
+    """(H, W, 3) uint8 RGB -> (3, H_in, W_in) float32 resized and mean-subtracted."""
+    t = torch.from_numpy(np.array(image, dtype=np.uint8, copy=True)).permute(2, 0, 1).float()[None]
+    t = F.interpolate(t, size=(cfg.image_height, cfg.image_width), mode="bilinear", align_corners=False,
+                      antialias=True)
+    mean = torch.tensor(cfg.pixel_mean, dtype=torch.float32).view(1, 3, 1, 1)
+    return (t - mean)[0]
+
+
+def make_input(frame, cfg: ModelConfig) -> FrameInput:
+    """FrameInput from a :class:`tlnet.data.dataset.Frame` (labels filtered to cfg.classes)."""
+    imgs = [preprocess(frame.left, cfg)]
+    if cfg.mode == "stereo":
+        imgs.append(preprocess(frame.right, cfg))
+    gt = frame.labels.of_type(*cfg.classes)
+    return FrameInput(torch.stack(imgs), frame.P2, frame.P3 if cfg.mode == "stereo" else None, frame.image_size,
+                      frame.plane, gt.boxes, gt.box2d, frame.frame_id)
+
+
+def _smooth_l1(pred, target):
+    return F.smooth_l1_loss(pred, target, beta=SMOOTH_L1_BETA, reduction="none").sum(dim=1).mean()
+
+
+def _sample(pos: np.ndarray, neg: np.ndarray, batch: int, fraction: float, rng) -> tuple:
+    """Balanced mini-batch: at most batch*fraction positives, negatives fill the rest."""
+    pos_idx = np.flatnonzero(pos)
+    neg_idx = np.flatnonzero(neg)
+    n_pos = min(len(pos_idx), int(batch * fraction))
+    pos_idx = rng.choice(pos_idx, n_pos, replace=False) if n_pos < len(pos_idx) else pos_idx
+    n_neg = min(len(neg_idx), batch - n_pos)
+    neg_idx = rng.choice(neg_idx, n_neg, replace=False) if n_neg < len(neg_idx) else neg_idx
+    return np.sort(pos_idx), np.sort(neg_idx)
+
+
+class TLNet(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.stereo = cfg.mode == "stereo"
+        self.backbone = VGGPyramid(cfg.widths, cfg.convs_per_block, cfg.batchnorm, cfg.pyramid_channels)
+        # paper: a plain 1x1 conv on pool5 to 2 channels (background, object)
+        self.objectness = nn.Conv2d(self.backbone.pool5_channels, 2, 1)
+        self.bottleneck = nn.Sequential(nn.Conv2d(cfg.pyramid_channels, cfg.rpn_channels, 1), nn.ReLU(inplace=True))
+        rpn_c = fused_channels(cfg.rpn_channels, cfg.fusion_rpn) if self.stereo else cfg.rpn_channels
+        ref_c = fused_channels(cfg.pyramid_channels, cfg.fusion_refine) if self.stereo else cfg.pyramid_channels
+        self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout)
+        self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
+                                 cfg.refine_fc_layers, cfg.dropout)
+        for m in (self.objectness, self.bottleneck[0]):
+            nn.init.xavier_uniform_(m.weight)
+            nn.init.zeros_(m.bias)
+        self.grid = anchor_grid(cfg.anchor_stride, cfg.anchor_depth, cfg.anchor_lateral)
+
+    @property
+    def device(self):
+        return next(self.parameters()).device
+
+    @property
+    def input_size(self):
+        return self.cfg.image_width, self.cfg.image_height
+
+    # ------------------------------------------------------------------ RoIs
+
+    def _rois(self, boxes: np.ndarray, P: np.ndarray, image_size, batch_index: int) -> torch.Tensor:
+        """(N, 5) RoIs (batch index, x1, y1, x2, y2) in input pixels of the boxes projected with P."""
+        b2d, _ = project_box3d_to_2d(boxes, P, image_size)
+        sx, sy = self.input_size[0] / image_size[0], self.input_size[1] / image_size[1]
+        b2d = np.nan_to_num(b2d) * [sx, sy, sx, sy]
+        rois = np.concatenate([np.full((len(b2d), 1), float(batch_index)), b2d], axis=1)
+        return torch.from_numpy(rois).float().to(self.device)
+
+    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, size: int, fusion: str):
+        """RoIAlign of 3D boxes on the left map (and right map, fused, in stereo).
+
+        fmap: (1 or 2, C, H_in, W_in) with the left view at batch index 0 and the right
+        at 1. Returns (N, C', size, size).
+        """
+        rois = [self._rois(boxes, inp.P2, inp.image_size, 0)]
+        if self.stereo:
+            rois.append(self._rois(boxes, inp.P3, inp.image_size, 1))
+        crops = roi_align(fmap, torch.cat(rois), output_size=size, spatial_scale=1.0, sampling_ratio=2,
+                          aligned=True)
+        if not self.stereo:
+            return crops
+        left, right = crops.split(len(boxes))
+        return fuse(left, right, fusion, self.cfg.coherence)
+
+    # ------------------------------------------------------------------ stages
+
+    def select_anchors(self, prob: np.ndarray, inp: FrameInput) -> np.ndarray:
+        """Anchors of the frame whose projected-centre cell has objectness >= threshold."""
+        cfg = self.cfg
+        pool = frame_anchors(self.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth)
+        if len(pool) == 0:
+            return pool
+        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL)
+        p = prob[cells[:, 0], cells[:, 1]]
+        keep = p >= cfg.objectness_threshold
+        if not keep.any():
+            keep = p >= cfg.objectness_fallback
+        idx = np.flatnonzero(keep)
+        if len(idx) > cfg.max_anchors:
+            idx = idx[np.argsort(-p[idx], kind="stable")[: cfg.max_anchors]]
+        return pool[np.sort(idx)]
+
+    def proposals(self, anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor) -> tuple:
+        """Decode RPN outputs, BEV NMS, top K. Returns ((K, 7) boxes, (K,) scores)."""
+        cfg = self.cfg
+        scores = torch.softmax(logits.detach().float(), dim=1)[:, 1].cpu()
+        aa = decode_rpn(to_axis_aligned(anchors), deltas.detach().double().cpu().numpy())
+        keep = nms(torch.from_numpy(bev_extents(aa)).float(), scores, cfg.rpn_nms_iou)[: cfg.rpn_topk].numpy()
+        return from_axis_aligned(aa[keep]), scores.numpy()[keep]
+
+    def objectness_loss(self, logits: torch.Tensor, inp: FrameInput) -> torch.Tensor:
+        cfg = self.cfg
+        target = objectness_targets(inp.gt_boxes, inp.gt_box2d, inp.P2, inp.image_size, self.input_size,
+                                    cfg.objectness_rule, cfg.objectness_radius, cfg.objectness_box_fraction, CELL)
+        t = torch.from_numpy(target).long().to(logits.device).view(-1)
+        ce = F.cross_entropy(logits[0].permute(1, 2, 0).reshape(-1, 2), t, reduction="none")
+        fg, bg = t == 1, t == 0
+        # balanced: foreground and background cells weigh the same whatever their counts
+        loss = ce[bg].mean() if bg.any() else ce.sum() * 0
+        if fg.any():
+            loss = loss + ce[fg].mean()
+        return loss
+
+    def forward_train(self, inp: FrameInput, stage: int, rng: np.random.Generator) -> dict:
+        """Losses of one frame. stage 1: objectness; 2: + RPN; 3 and 4: + refinement."""
+        cfg = self.cfg
+        pool5, feat = self.backbone(inp.images.to(self.device))
+        obj_logits = self.objectness(pool5[:1])
+        losses = {"objectness": self.objectness_loss(obj_logits, inp)}
+        if stage < 2:
+            return losses
+        prob = torch.softmax(obj_logits.detach(), 1)[0, 1].cpu().numpy()
+        anchors = self.select_anchors(prob, inp)
+        zero = feat.sum() * 0
+        gt = inp.gt_boxes
+        if len(anchors) == 0:
+            losses.update(rpn_cls=zero, rpn_reg=zero)
+            if stage >= 3:
+                losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
+            return losses
+        # ---- RPN targets (axis-aligned BEV IoU, ground truth ortho-rotated)
+        a_aa = to_axis_aligned(anchors)
+        if len(gt):
+            g_aa = to_axis_aligned(gt)
+            iou = iou_bev_axis_aligned(a_aa, g_aa)
+            best = iou.argmax(axis=1)
+            max_iou = iou[np.arange(len(anchors)), best]
+            pos = max_iou >= cfg.rpn_pos_iou
+            # each ground truth keeps its best anchor, so far or off-grid objects still train
+            top = iou.argmax(axis=0)
+            pos[top[iou[top, np.arange(len(gt))] > 0]] = True
+            neg = (max_iou < cfg.rpn_neg_iou) & ~pos
+        else:
+            pos = np.zeros(len(anchors), bool)
+            neg = np.ones(len(anchors), bool)
+            best = np.zeros(len(anchors), np.int64)
+        pos_idx, neg_idx = _sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
+        rpn_map = self.bottleneck(feat)
+        if stage >= 3:  # proposals need scores for every anchor
+            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn))
+            sel = np.concatenate([pos_idx, neg_idx])
+            s_logits, s_deltas = logits[sel], deltas[sel]
+        else:
+            sel = np.concatenate([pos_idx, neg_idx])
+            s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size,
+                                                            cfg.fusion_rpn))
+        labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
+        labels[: len(pos_idx)] = 1
+        losses["rpn_cls"] = F.cross_entropy(s_logits, labels)
+        if len(pos_idx):
+            t = encode_rpn(a_aa[pos_idx], to_axis_aligned(gt)[best[pos_idx]])
+            losses["rpn_reg"] = RPN_REG_WEIGHT * _smooth_l1(s_deltas[: len(pos_idx)],
+                                                            torch.from_numpy(t).float().to(self.device))
+        else:
+            losses["rpn_reg"] = zero
+        if stage < 3:
+            return losses
+        # ---- refinement
+        props, _ = self.proposals(anchors, logits, deltas)
+        if cfg.add_gt_proposals and len(gt):
+            props = np.concatenate([props, gt], axis=0)
+        if len(gt):
+            iou = iou_bev_axis_aligned(to_axis_aligned(props), to_axis_aligned(gt))
+            best = iou.argmax(axis=1)
+            max_iou = iou[np.arange(len(props)), best]
+            pos, neg = max_iou >= cfg.refine_pos_iou, max_iou < cfg.refine_neg_iou
+        else:
+            pos, neg = np.zeros(len(props), bool), np.ones(len(props), bool)
+        pos_idx, neg_idx = _sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
+        sel = np.concatenate([pos_idx, neg_idx])
+        if len(sel) == 0:
+            losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
+            return losses
+        cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, cfg.refine_roi_size, cfg.fusion_refine))
+        labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
+        labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
+        losses["refine_cls"] = F.cross_entropy(cls, labels)
+        if len(pos_idx):
+            t = torch.from_numpy(encode_refine(props[pos_idx], gt[best[pos_idx]], cfg.orientation)).float().to(self.device)
+            losses["refine_box"] = REFINE_BOX_WEIGHT * _smooth_l1(box[: len(pos_idx)], t[:, :6])
+            losses["refine_ori"] = REFINE_ORI_WEIGHT * _smooth_l1(ori[: len(pos_idx)], t[:, 6:])
+        else:
+            losses.update(refine_box=zero, refine_ori=zero)
+        return losses
+
+    @torch.no_grad()
+    def predict(self, inp: FrameInput) -> dict:
+        """Detections of one frame: dict of boxes (N, 7), scores (N,), and the stage outputs."""
+        cfg = self.cfg
+        pool5, feat = self.backbone(inp.images.to(self.device))
+        prob = torch.softmax(self.objectness(pool5[:1]), 1)[0, 1].cpu().numpy()
+        anchors = self.select_anchors(prob, inp)
+        empty = {"boxes": np.zeros((0, 7)), "scores": np.zeros(0), "objectness": prob, "num_anchors": len(anchors),
+                 "proposals": np.zeros((0, 7))}
+        if len(anchors) == 0:
+            return empty
+        logits, deltas = self.rpn(self.roi_features(self.bottleneck(feat), anchors, inp, cfg.rpn_roi_size,
+                                                    cfg.fusion_rpn))
+        props, _ = self.proposals(anchors, logits, deltas)
+        if len(props) == 0:
+            return empty
+        cls, box, ori = self.refine(self.roi_features(feat, props, inp, cfg.refine_roi_size, cfg.fusion_refine))
+        scores = torch.softmax(cls.float(), 1)[:, 1].cpu()
+        deltas = torch.cat([box, ori], 1).double().cpu().numpy()
+        boxes = decode_refine(props, deltas, cfg.orientation)
+        keep = nms(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou)
+        keep = keep[: cfg.final_topk].numpy()
+        keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
+        return {"boxes": boxes[keep], "scores": scores.numpy()[keep].astype(np.float64), "objectness": prob,
+                "num_anchors": len(anchors), "proposals": props}

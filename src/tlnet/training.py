@@ -1,0 +1,256 @@
+"""Staged training (paper): objectness -> + RPN -> + refinement (Adam) -> SGD fine-tuning.
+
+A run folder holds::
+
+    RUN/config.json       the resolved configuration (also inside every checkpoint)
+    RUN/last.pt           latest checkpoint (atomic: written to a temporary file, renamed)
+    RUN/final.pt          checkpoint after the last iteration
+    RUN/metrics.csv       losses per logged iteration
+    RUN/val.csv           validation AP (when a validation split is given)
+
+Determinism: frame order comes from (seed, epoch), mini-batch sampling from
+(seed, iteration), and the torch RNG state (dropout) is saved in each checkpoint, so
+``--resume`` continues with exactly the step an uninterrupted run would take next.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import Config, config_from_dict
+from .data.dataset import KittiDataset
+from .errors import TLNetError
+from .model.detector import TLNet, make_input
+
+STAGE_NAMES = ("objectness", "rpn", "refinement", "sgd")
+
+
+def stage_of(iteration: int, stage_iters) -> int:
+    """1-based stage of a 0-based iteration under the schedule ``stage_iters``."""
+    edges = np.cumsum(stage_iters)
+    for k, edge in enumerate(edges):
+        if iteration < edge:
+            return k + 1
+    return len(stage_iters)
+
+
+def class_mean_size(ds: KittiDataset, cls: str) -> tuple:
+    """Mean (h, w, l) of objects of class ``cls`` over the labels of a split."""
+    sizes = [ds.labels(fid).of_type(cls).boxes[:, 3:6] for fid in ds.ids]
+    sizes = np.concatenate(sizes) if sizes else np.zeros((0, 3))
+    if len(sizes) == 0:
+        raise TLNetError(f"no '{cls}' objects in the training split; cannot compute the anchor size", ds.split_file)
+    return tuple(float(v) for v in sizes.mean(axis=0))
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def make_optimizer(model, cfg: Config, stage: int):
+    t = cfg.train
+    if stage >= 4:
+        return torch.optim.SGD(model.parameters(), lr=t.sgd_lr, momentum=t.sgd_momentum, weight_decay=t.weight_decay)
+    return torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+
+
+def save_checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, extra=None) -> None:
+    """Write a checkpoint atomically (temporary file + rename)."""
+    state = {
+        "format": "tlnet-checkpoint-1",
+        "mode": cfg.model.mode,
+        "config": cfg.to_dict(),
+        "iteration": iteration,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "optimizer_kind": type(optimizer).__name__,
+        "torch_rng": torch.get_rng_state(),
+        "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "extra": extra or {},
+    }
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint_file(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise TLNetError("checkpoint not found", path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for corrupt files
+        raise TLNetError(f"not a readable checkpoint ({type(exc).__name__})", path) from None
+    if not isinstance(state, dict) or state.get("format") != "tlnet-checkpoint-1":
+        raise TLNetError("not a tlnet checkpoint", path)
+    return state
+
+
+class FrameCache:
+    """Preprocessed network inputs per frame, kept in memory when they are small."""
+
+    def __init__(self, ds: KittiDataset, cfg, max_pixels=256 * 832):
+        self.ds, self.cfg = ds, cfg
+        self.keep = cfg.image_height * cfg.image_width <= max_pixels
+        self.items = {}
+
+    def __getitem__(self, index):
+        if index in self.items:
+            return self.items[index]
+        inp = make_input(self.ds[index], self.cfg)
+        if self.keep:
+            self.items[index] = inp
+        return inp
+
+
+def _log_row(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, "a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val_split: str | None = None,
+          progress: bool = True, max_iterations: int | None = None) -> dict:
+    """Train a detector; returns a summary dict (iterations, seconds, last losses, val AP).
+
+    ``max_iterations`` stops early (tests, benchmarks); the schedule itself is unchanged.
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    last = out / "last.pt"
+    if last.exists() and not resume:
+        raise TLNetError("run folder already holds a checkpoint; pass --resume to continue it or choose another --out",
+                         out)
+    if resume and not last.exists():
+        raise TLNetError("nothing to resume: no last.pt in the run folder", out)
+    torch.manual_seed(cfg.train.seed)
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    device = resolve_device(cfg.train.device)
+    stereo = cfg.model.mode == "stereo"
+    ds = KittiDataset(data_root, split, stereo=stereo)
+    state = None
+    if resume:
+        state = load_checkpoint_file(last)
+        saved = config_from_dict(state["config"])
+        if saved.model.mode != cfg.model.mode:
+            raise TLNetError(f"checkpoint is {saved.model.mode}, not {cfg.model.mode}", last)
+        cfg = saved
+    else:
+        if len(cfg.model.classes) != 1:
+            raise TLNetError("only one class per model is supported (model.classes)")
+        cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])
+        (out / "config.json").write_text(cfg.to_json())
+    model = TLNet(cfg.model).to(device)
+    total = int(sum(cfg.train.stage_iters))
+    start = 0
+    optimizer = make_optimizer(model, cfg, 1)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        start = int(state["iteration"])
+        optimizer = make_optimizer(model, cfg, stage_of(start, cfg.train.stage_iters) if start < total else 4)
+        if type(optimizer).__name__ == state["optimizer_kind"]:
+            optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        if state["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+    names = set(cfg.model.classes)
+    eligible = [i for i, fid in enumerate(ds.ids)
+                if not cfg.train.skip_empty or any(t in names for t in ds.labels(fid).types)]
+    if not eligible:
+        raise TLNetError(f"no frame of the split has a {'/'.join(names)} object", ds.split_file)
+    cache = FrameCache(ds, cfg.model)
+    stop = total if max_iterations is None else min(total, start + max_iterations)
+    model.train()
+    smoothed = {}
+    t0 = time.time()
+    bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
+               disable=not progress, dynamic_ncols=True)
+    val_rows = []
+    for it in bar:
+        stage = stage_of(it, cfg.train.stage_iters)
+        if stage == 4 and not isinstance(optimizer, torch.optim.SGD):
+            optimizer = make_optimizer(model, cfg, 4)
+        epoch, pos = divmod(it, len(eligible))
+        order = np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))
+        inp = cache[eligible[order[pos]]]
+        rng = np.random.default_rng([cfg.train.seed, 1_000_003, it])
+        losses = model.forward_train(inp, stage, rng)
+        loss = sum(losses.values())
+        if not torch.isfinite(loss):
+            raise TLNetError(f"loss became {float(loss)} at iteration {it} (frame {inp.frame_id}); "
+                             "lower train.lr or check the data", out)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.train.grad_clip > 0:
+            for p in model.parameters():
+                if p.grad is not None:
+                    torch.nn.utils.clip_grad_norm_(p, cfg.train.grad_clip)
+        optimizer.step()
+        for k, v in losses.items():
+            v = float(v.detach())
+            smoothed[k] = 0.9 * smoothed.get(k, v) + 0.1 * v
+        done = it + 1
+        if done % cfg.train.log_every == 0 or done == stop:
+            bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in smoothed.items()}})
+            _log_row(out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
+                                           **{k: f"{float(losses.get(k, 0.0)):.5f}" for k in (
+                                               "objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box",
+                                               "refine_ori")}})
+        if done % cfg.train.checkpoint_every == 0 or done == stop:
+            save_checkpoint(last, model, optimizer, cfg, done)
+        if val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < total and stage >= 3:
+            val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
+            model.train()
+    bar.close()
+    seconds = time.time() - t0
+    if stop == total:
+        save_checkpoint(out / "final.pt", model, optimizer, cfg, total)
+        if val_split:
+            val_rows.append(_validate(model, cfg, data_root, val_split, out, total))
+    return {"iterations": stop - start, "seconds": seconds, "iterations_per_second": (stop - start) / max(seconds, 1e-9),
+            "losses": smoothed, "val": val_rows, "config": cfg}
+
+
+def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: int) -> dict:
+    """AP on the first ``train.val_frames`` frames of a split, logged to val.csv."""
+    from .evaluation import evaluate
+    from .inference import predict_dataset
+
+    ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo")
+    ids = ds.ids[: cfg.train.val_frames] if cfg.train.val_frames else ds.ids
+    ds.ids = ids
+    gts, dets = [], []
+    for fid, objects in predict_dataset(model, ds, progress=False):
+        gts.append(ds.labels(fid))
+        dets.append(objects)
+    res = evaluate(gts, dets, classes=tuple(cfg.model.classes))
+    cls = cfg.model.classes[0]
+    row = {"iteration": iteration, "frames": len(ids)}
+    for metric, thr in (("3d", "0.5"), ("bev", "0.5"), ("3d", "0.7"), ("loc", "1.0")):
+        row[f"{metric}@{thr}_moderate_R11"] = round(res[cls][metric][thr]["R11"]["moderate"], 2)
+    _log_row(out / "val.csv", row)
+    return row
+
+
+def save_json(path, data) -> None:
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+__all__ = ["train", "stage_of", "save_checkpoint", "load_checkpoint_file", "class_mean_size"]

@@ -1,0 +1,31 @@
+import pytest
+
+from tlnet.config import config_from_dict, make_config
+from tlnet.errors import TLNetError
+
+
+def test_presets_and_overrides():
+    paper = make_config("paper")
+    assert paper.model.widths == (64, 128, 256, 512, 512) and paper.model.image_height == 384
+    assert paper.train.stage_iters == (20000, 40000, 60000, 20000) and paper.model.rpn_topk == 1024
+    cfg = make_config("cpu", ["train.lr=3e-4", "model.batchnorm=false", "model.widths=8,8,16,16,16"], mode="mono")
+    assert cfg.train.lr == 3e-4 and cfg.model.batchnorm is False and cfg.model.widths == (8, 8, 16, 16, 16)
+    assert cfg.model.mode == "mono"
+    assert config_from_dict(cfg.to_dict()) == cfg
+
+
+def test_unknown_key_lists_valid_ones():
+    with pytest.raises(TLNetError) as err:
+        make_config("cpu", ["train.learning_rate=1"])
+    assert "unknown config key 'train.learning_rate'" in str(err.value) and "train.lr" in str(err.value)
+    with pytest.raises(TLNetError, match="unknown preset 'gpu'"):
+        make_config("gpu")
+
+
+def test_bad_values_rejected():
+    with pytest.raises(TLNetError, match="bad value 'fast' for train.lr"):
+        make_config("cpu", ["train.lr=fast"])
+    with pytest.raises(TLNetError, match="model.fusion_rpn must be one of reweight, add, concat"):
+        make_config("cpu", ["model.fusion_rpn=mean"])
+    with pytest.raises(TLNetError, match="multiples of 32"):
+        make_config("cpu", ["model.image_height=100"])

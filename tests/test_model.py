@@ -1,0 +1,217 @@
+"""Detector stages: shapes, anchors, objectness targets, encodings, training, resume, export."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from tlnet.config import make_config
+from tlnet.data.dataset import KittiDataset
+from tlnet.data.kitti import Objects, format_calib, format_plane, read_labels, write_labels
+from tlnet.geometry import alpha_from_ry, iou_bev, project_box3d_to_2d, project_points
+from tlnet.model.anchors import (
+    anchor_grid, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
+    objectness_targets, to_axis_aligned,
+)
+from tlnet.model.detector import TLNet, make_input
+from tlnet.training import load_checkpoint_file, stage_of, train
+
+from conftest import P2_KITTI, P3_KITTI
+
+W, H = 1242, 375
+CARS = np.array([[-2.0, 1.65, 15.0, 1.5, 1.6, 3.9, 0.3], [4.0, 1.65, 25.0, 1.5, 1.7, 4.1, -1.2]])
+
+
+def paint(P, rng):
+    """An image with textured rectangles where the cars project (enough to learn one frame)."""
+    img = rng.integers(60, 120, size=(H, W, 3), dtype=np.uint8)
+    b2d, _ = project_box3d_to_2d(CARS, P, (W, H))
+    for k, (x1, y1, x2, y2) in enumerate(b2d.astype(int)):
+        patch = rng.integers(0, 255, size=(y2 - y1, x2 - x1, 3), dtype=np.uint8)
+        patch[..., k] = 250
+        img[y1:y2, x1:x2] = patch
+    return img
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    t = root / "training"
+    for d in ("image_2", "image_3", "calib", "label_2", "planes"):
+        (t / d).mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    ids = ["000000", "000001"]
+    for fid in ids:
+        Image.fromarray(paint(P2_KITTI, rng)).save(t / "image_2" / f"{fid}.png")
+        Image.fromarray(paint(P3_KITTI, rng)).save(t / "image_3" / f"{fid}.png")
+        (t / "calib" / f"{fid}.txt").write_text(format_calib({"P0": P2_KITTI, "P1": P2_KITTI, "P2": P2_KITTI, "P3": P3_KITTI}))
+        (t / "planes" / f"{fid}.txt").write_text(format_plane([0, -1, 0, 1.65]))
+        b2d, trunc = project_box3d_to_2d(CARS, P2_KITTI, (W, H))
+        write_labels(t / "label_2" / f"{fid}.txt", Objects(
+            types=["Car", "Car"], truncated=trunc, occluded=np.zeros(2, np.int64),
+            alpha=alpha_from_ry(CARS[:, 6], CARS[:, 0], CARS[:, 2]), box2d=b2d, boxes=CARS))
+    (root / "ImageSets").mkdir()
+    (root / "ImageSets" / "train.txt").write_text("".join(i + "\n" for i in ids))
+    return root
+
+
+# ------------------------------------------------------------------ anchors and targets
+
+def test_anchor_count_and_placement_on_flat_plane():
+    grid = anchor_grid(0.25, (0.0, 70.0), (-40.0, 40.0))
+    assert len(grid) == 320 * 280
+    np.testing.assert_allclose(np.unique(np.diff(np.unique(grid[:, 0]))), 0.25)
+    anchors = frame_anchors(grid, (1.5, 1.6, 3.9), [0, -1, 0, 1.65], P2_KITTI, (W, H), min_depth=1.0)
+    assert np.all(anchors[:, 1] == 1.65)  # bottoms on the road 1.65 m below the camera
+    n = len(anchors) // 2
+    assert np.all(anchors[:n, 6] == 0) and np.allclose(anchors[n:, 6], math.pi / 2)
+    centre = anchors[:, :3] - [0, 0.75, 0]
+    uv = project_points(centre, P2_KITTI)
+    assert np.all((uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
+    assert anchors[:, 2].min() >= 1.0 and anchors[:, 2].max() < 70.0
+    # at depth z the frustum is |x| < z * cx / f wide: count one row by hand
+    row = anchors[:n][np.isclose(anchors[:n, 2], 40.125)]
+    expected = np.sum((np.arange(-40 + 0.125, 40, 0.25) * 721.5377 / 40.125 + 609.5593 + 44.85728 / 40.125 >= 0)
+                      & (np.arange(-40 + 0.125, 40, 0.25) * 721.5377 / 40.125 + 609.5593 + 44.85728 / 40.125 < W))
+    assert len(row) == expected
+    tilted = frame_anchors(grid, (1.5, 1.6, 3.9), [0, -1, 0.05, 1.65], P2_KITTI, (W, H), 1.0)
+    np.testing.assert_allclose(tilted[:, 1], 1.65 + 0.05 * tilted[:, 2])  # y = -(c z + d) / b
+
+
+def test_objectness_targets_paper_and_official_rules():
+    box = np.array([[0.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0]])
+    centre = project_points(box[:, :3] - [0, 0.75, 0], P2_KITTI)[0]
+    t = objectness_targets(box, np.zeros((1, 4)), P2_KITTI, (W, H), (W, H // 32 * 32 + 32), "paper", 1.8, cell=32)
+    rows, cols = np.nonzero(t)
+    cu, cv = (cols + 0.5) * 32, (rows + 0.5) * 32 * (H // 32 * 32 + 32) / H
+    # every foreground cell centre is within 1.8 cells of the projected centre, and only those
+    gy, gx = np.mgrid[0:t.shape[0], 0:t.shape[1]]
+    sy = (H // 32 * 32 + 32) / H
+    d = np.hypot((gx + 0.5) * 32 - centre[0], (gy + 0.5) * 32 - centre[1] * sy)
+    np.testing.assert_array_equal(t == 1, d < 1.8 * 32)
+    assert t.sum() >= 8
+    b2d = np.array([[100.0, 100.0, 300.0, 200.0]])
+    t2 = objectness_targets(box, b2d, P2_KITTI, (W, H), (W + 6, 384), "official", box_fraction=0.25, cell=32)
+    assert t2.shape == (12, 39) and t2.sum() > 0
+    rows, cols = np.nonzero(t2)
+    assert cols.min() * 32 + 16 >= 150 * (W + 6) / W - 32 and cols.max() * 32 + 16 <= 250 * (W + 6) / W + 32
+
+
+def test_encodings_round_trip():
+    rng = np.random.default_rng(0)
+    gt = np.c_[rng.uniform(-10, 10, 30), rng.uniform(1, 2, 30), rng.uniform(5, 50, 30), rng.uniform(1.3, 1.8, 30),
+               rng.uniform(1.5, 1.8, 30), rng.uniform(3.5, 4.5, 30), rng.uniform(-math.pi, math.pi, 30)]
+    anchors = gt + rng.normal(0, 0.3, gt.shape) * [1, 0.1, 1, 0.05, 0.05, 0.1, 0]
+    anchors[:, 6] = rng.choice([0.0, math.pi / 2], 30)
+    a_aa, g_aa = to_axis_aligned(anchors), to_axis_aligned(gt)
+    np.testing.assert_allclose(decode_rpn(a_aa, encode_rpn(a_aa, g_aa)), g_aa, atol=1e-9)
+    for orientation in ("local", "global"):
+        t = encode_refine(anchors, gt, orientation)
+        back = decode_refine(anchors, t, orientation)
+        np.testing.assert_allclose(back[:, :6], gt[:, :6], atol=1e-9)
+        np.testing.assert_allclose(np.cos(back[:, 6] - gt[:, 6]), 1.0, atol=1e-9)  # heading, no pi ambiguity
+    # axis-aligned form: the longer side becomes the length, yaw 0 or 90 degrees
+    box = from_axis_aligned(np.array([[0, 1, 10, 1.6, 1.5, 3.9]]))
+    np.testing.assert_allclose(box, [[0, 1, 10, 1.5, 1.6, 3.9, math.pi / 2]])
+
+
+def test_stage_schedule():
+    assert [stage_of(i, (2, 3, 1, 2)) for i in range(8)] == [1, 1, 2, 2, 2, 3, 4, 4]
+
+
+# ------------------------------------------------------------------ the network
+
+@pytest.mark.parametrize("mode,fusion", [("mono", "reweight"), ("stereo", "reweight"), ("stereo", "concat"),
+                                         ("stereo", "add")])
+def test_shapes_through_every_stage(scene, mode, fusion):
+    cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}"], mode=mode).model
+    model = TLNet(cfg)
+    ds = KittiDataset(scene, "train", stereo=mode == "stereo")
+    inp = make_input(ds[0], cfg)
+    assert inp.images.shape == (2 if mode == "stereo" else 1, 3, 64, 192)
+    pool5, feat = model.backbone(inp.images)
+    assert pool5.shape == (inp.images.shape[0], 16, 2, 6) and feat.shape == (inp.images.shape[0], 8, 64, 192)
+    losses = model.forward_train(inp, 3, np.random.default_rng(0))
+    assert set(losses) == {"objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori"}
+    assert all(torch.isfinite(v) for v in losses.values())
+    sum(losses.values()).backward()
+    first = model.backbone.blocks[0][0].weight.grad
+    assert first is not None and first.abs().sum() > 0
+    model.eval()
+    out = model.predict(inp)
+    assert out["boxes"].shape[1] == 7 and len(out["scores"]) == len(out["boxes"])
+    assert out["objectness"].shape == (2, 6)
+
+
+def test_stereo_gradients_flow_through_both_images(scene):
+    cfg = make_config("tiny", mode="stereo").model
+    model = TLNet(cfg)
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
+    images = inp.images.clone().requires_grad_(True)
+    inp.images = images
+    losses = model.forward_train(inp, 3, np.random.default_rng(0))
+    (losses["rpn_cls"] + losses["refine_cls"]).backward()
+    assert images.grad[0].abs().sum() > 0 and images.grad[1].abs().sum() > 0
+
+
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_few_iterations_lower_each_loss(scene, mode):
+    torch.manual_seed(0)
+    cfg = make_config("tiny", ["model.dropout=0", "train.lr=3e-3"], mode=mode)
+    cfg.model.anchor_size = (1.5, 1.65, 4.0)
+    model = TLNet(cfg.model)
+    inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    history = []
+    for it in range(40):
+        losses = model.forward_train(inp, 3, np.random.default_rng(it))
+        history.append({k: float(v.detach()) for k, v in losses.items()})
+        opt.zero_grad()
+        sum(losses.values()).backward()
+        opt.step()
+    for key in history[0]:
+        first = np.mean([h[key] for h in history[:5]])
+        last = np.mean([h[key] for h in history[-5:]])
+        assert last < first, (key, first, last)
+
+
+def test_checkpoint_resume_gives_the_same_next_step(scene, tmp_path):
+    cfg = make_config("tiny", ["train.stage_iters=2,2,2,2", "train.checkpoint_every=100"], mode="stereo")
+    train(cfg, scene, "train", tmp_path / "a", progress=False, max_iterations=5)
+    train(cfg, scene, "train", tmp_path / "a", resume=True, progress=False, max_iterations=1)
+    cfg2 = make_config("tiny", ["train.stage_iters=2,2,2,2", "train.checkpoint_every=100"], mode="stereo")
+    train(cfg2, scene, "train", tmp_path / "b", progress=False, max_iterations=6)
+    a = load_checkpoint_file(tmp_path / "a" / "last.pt")
+    b = load_checkpoint_file(tmp_path / "b" / "last.pt")
+    assert a["iteration"] == b["iteration"] == 6
+    for k in b["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], msg=k)
+
+
+def test_refuses_to_overwrite_a_run(scene, tmp_path):
+    from tlnet.errors import TLNetError
+
+    cfg = make_config("tiny", mode="mono")
+    train(cfg, scene, "train", tmp_path, progress=False, max_iterations=1)
+    with pytest.raises(TLNetError, match="already holds a checkpoint"):
+        train(make_config("tiny", mode="mono"), scene, "train", tmp_path, progress=False, max_iterations=1)
+
+
+def test_inference_writes_kitti_files_the_evaluator_reads(scene, tmp_path):
+    from tlnet.cli import main
+
+    cfg = make_config("tiny", mode="stereo")
+    train(cfg, scene, "train", tmp_path / "run", progress=False)
+    assert main(["infer", "--checkpoint", str(tmp_path / "run" / "final.pt"), "--data", str(scene), "--split", "train",
+                 "--out", str(tmp_path / "res"), "--no-progress"]) == 0
+    files = sorted((tmp_path / "res").glob("*.txt"))
+    assert [f.stem for f in files] == ["000000", "000001"]
+    for f in files:
+        obj = read_labels(f, require_score=True)
+        assert np.all(obj.box2d[:, 0] >= 0) and np.all(obj.box2d[:, 2] <= W - 1)
+        np.testing.assert_allclose(obj.alpha, alpha_from_ry(obj.boxes[:, 6], obj.boxes[:, 0], obj.boxes[:, 2]), atol=0.02)
+    code = main(["eval", "--label-dir", str(scene / "training" / "label_2"), "--result-dir", str(tmp_path / "res"),
+                 "--json", str(tmp_path / "ap.json")])
+    assert code == 0 and (tmp_path / "ap.json").exists()
