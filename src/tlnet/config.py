@@ -56,6 +56,7 @@ class ModelConfig:
     rpn_batch: int = 512
     rpn_pos_fraction: float = 0.5
     rpn_nms_iou: float = 0.8
+    rpn_pre_nms: int = 6000  # best-scoring boxes entering the RPN NMS
     rpn_topk: int = 1024  # K proposals, training and inference (paper)
     # -- refinement
     refine_roi_size: int = 7
@@ -121,6 +122,7 @@ def _cpu() -> Config:
     m.pyramid_channels = 16
     m.image_height, m.image_width = 128, 416
     m.rpn_topk = 256
+    m.rpn_pre_nms = 2000
     m.rpn_fc = 128
     m.refine_fc = 256
     m.refine_fc_layers = 2

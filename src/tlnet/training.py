@@ -59,8 +59,9 @@ def resolve_device(name: str) -> torch.device:
 def make_optimizer(model, cfg: Config, stage: int):
     t = cfg.train
     if stage >= 4:
-        return torch.optim.SGD(model.parameters(), lr=t.sgd_lr, momentum=t.sgd_momentum, weight_decay=t.weight_decay)
-    return torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+        return torch.optim.SGD(model.parameters(), lr=t.sgd_lr, momentum=t.sgd_momentum, weight_decay=t.weight_decay,
+                               foreach=True)
+    return torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay, foreach=True)
 
 
 def save_checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, extra=None) -> None:

@@ -37,7 +37,7 @@ def anchor_grid(stride: float, depth: tuple, lateral: tuple) -> np.ndarray:
     return np.stack([gx.ravel(), gz.ravel()], axis=1)
 
 
-def frame_anchors(grid: np.ndarray, size: tuple, plane, P2, image_size, min_depth: float) -> np.ndarray:
+def frame_anchors(grid: np.ndarray, size: tuple, plane, P2, image_size, min_depth: float, return_uv: bool = False):
     """Anchor pool of one frame: the grid on the ground plane, both yaws, inside the view.
 
     Args:
@@ -50,7 +50,8 @@ def frame_anchors(grid: np.ndarray, size: tuple, plane, P2, image_size, min_dept
 
     Returns:
         (A, 7) anchors (x, y, z, h, w, l, ry), ry in {0, pi/2}, whose projected 3D centre
-        falls inside the image (the view frustum) and is at least ``min_depth`` ahead.
+        falls inside the image (the view frustum) and is at least ``min_depth`` ahead;
+        with ``return_uv`` also (A, 2) those projected centres (pixels).
     """
     h, w, l = size
     x, z = grid[:, 0], grid[:, 1]
@@ -65,16 +66,21 @@ def frame_anchors(grid: np.ndarray, size: tuple, plane, P2, image_size, min_dept
     base = np.stack([x, y, z, np.full(n, h), np.full(n, w), np.full(n, l)], axis=1)
     yaw0 = np.concatenate([base, np.zeros((n, 1))], axis=1)
     yaw90 = np.concatenate([base, np.full((n, 1), math.pi / 2)], axis=1)
-    return np.concatenate([yaw0, yaw90], axis=0)
+    anchors = np.concatenate([yaw0, yaw90], axis=0)
+    if return_uv:
+        return anchors, np.concatenate([uv[inside], uv[inside]], axis=0)
+    return anchors
 
 
-def centre_cells(boxes: np.ndarray, P2, image_size, input_size, cell: int = 32) -> np.ndarray:
+def centre_cells(boxes: np.ndarray, P2, image_size, input_size, cell: int = 32, uv=None) -> np.ndarray:
     """(N, 2) integer (row, col) pool5 cells under the projected 3D centres of boxes.
 
-    Centres are projected with P2, scaled to the network input (input_size = (W_in,
-    H_in)) and clipped into the grid, so truncated objects map to border cells.
+    Centres are projected with P2 (or given as ``uv`` pixels), scaled to the network
+    input (input_size = (W_in, H_in)) and clipped into the grid, so truncated objects
+    map to border cells.
     """
-    uv = project_points(gravity_center(boxes), P2)
+    if uv is None:
+        uv = project_points(gravity_center(boxes), P2)
     sx, sy = input_size[0] / image_size[0], input_size[1] / image_size[1]
     cols = np.clip(np.floor(np.nan_to_num(uv[:, 0]) * sx / cell), 0, input_size[0] // cell - 1)
     rows = np.clip(np.floor(np.nan_to_num(uv[:, 1]) * sy / cell), 0, input_size[1] // cell - 1)

@@ -152,10 +152,11 @@ class TLNet(nn.Module):
     def select_anchors(self, prob: np.ndarray, inp: FrameInput) -> np.ndarray:
         """Anchors of the frame whose projected-centre cell has objectness >= threshold."""
         cfg = self.cfg
-        pool = frame_anchors(self.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth)
+        pool, uv = frame_anchors(self.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth,
+                                 return_uv=True)
         if len(pool) == 0:
             return pool
-        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL)
+        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL, uv=uv)
         p = prob[cells[:, 0], cells[:, 1]]
         keep = p >= cfg.objectness_threshold
         if not keep.any():
@@ -170,7 +171,10 @@ class TLNet(nn.Module):
         cfg = self.cfg
         scores = torch.softmax(logits.detach().float(), dim=1)[:, 1].cpu()
         aa = decode_rpn(to_axis_aligned(anchors), deltas.detach().double().cpu().numpy())
-        keep = nms(torch.from_numpy(bev_extents(aa)).float(), scores, cfg.rpn_nms_iou)[: cfg.rpn_topk].numpy()
+        # NMS is quadratic: run it on the best rpn_pre_nms boxes only (as Faster R-CNN)
+        pre = torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms]
+        keep = nms(torch.from_numpy(bev_extents(aa[pre.numpy()])).float(), scores[pre], cfg.rpn_nms_iou)
+        keep = pre[keep[: cfg.rpn_topk]].numpy()
         return from_axis_aligned(aa[keep]), scores.numpy()[keep]
 
     def objectness_loss(self, logits: torch.Tensor, inp: FrameInput) -> torch.Tensor:
@@ -221,14 +225,9 @@ class TLNet(nn.Module):
             best = np.zeros(len(anchors), np.int64)
         pos_idx, neg_idx = _sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
         rpn_map = self.bottleneck(feat)
-        if stage >= 3:  # proposals need scores for every anchor
-            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn))
-            sel = np.concatenate([pos_idx, neg_idx])
-            s_logits, s_deltas = logits[sel], deltas[sel]
-        else:
-            sel = np.concatenate([pos_idx, neg_idx])
-            s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size,
-                                                            cfg.fusion_rpn))
+        sel = np.concatenate([pos_idx, neg_idx])
+        # the loss needs gradients on the sampled anchors only
+        s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size, cfg.fusion_rpn))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1
         losses["rpn_cls"] = F.cross_entropy(s_logits, labels)
@@ -240,7 +239,9 @@ class TLNet(nn.Module):
             losses["rpn_reg"] = zero
         if stage < 3:
             return losses
-        # ---- refinement
+        # ---- refinement: proposals from every anchor (no gradient flows into them)
+        with torch.no_grad():
+            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn))
         props, _ = self.proposals(anchors, logits, deltas)
         if cfg.add_gt_proposals and len(gt):
             props = np.concatenate([props, gt], axis=0)
