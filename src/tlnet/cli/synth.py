@@ -1,0 +1,35 @@
+"""``tlnet synth``: write a synthetic stereo dataset in the KITTI object layout."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "synth", help="generate synthetic stereo street scenes in the KITTI object layout",
+        description="Ray-traces street scenes (road, buildings, cars, vans, pedestrians, cyclists, clutter) from "
+                    "two KITTI-like rectified cameras and writes ROOT/training/{image_2,image_3,calib,label_2,planes}, "
+                    "ROOT/ImageSets/{train,val,trainval}.txt, ROOT/stats.json and ROOT/contact_sheet.png. "
+                    "Frame i depends only on (seed, i): re-runs are byte-identical for any --workers.")
+    p.add_argument("--out", required=True, help="dataset root to create (must be empty unless --force)")
+    p.add_argument("--frames", type=int, required=True, help="number of frames")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--val-fraction", type=float, default=0.5,
+                   help="fraction of frames (the last ones) in val.txt (default 0.5)")
+    p.add_argument("--width", type=int, default=1242, help="image width (default 1242, KITTI)")
+    p.add_argument("--height", type=int, default=375, help="image height (default 375, KITTI)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite a non-empty --out (removes only files this command writes)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..data.synth import format_stats, generate_dataset
+
+    stats = generate_dataset(args.out, args.frames, seed=args.seed, val_fraction=args.val_fraction,
+                             width=args.width, height=args.height, workers=args.workers, force=args.force,
+                             progress=not args.no_progress)
+    print(format_stats(stats))
+    print(f"wrote {args.out} (stats.json, contact_sheet.png)")
+    return 0

@@ -1,0 +1,43 @@
+"""Synthetic stereo scenes in the KITTI object layout (``tlnet synth``).
+
+KITTI cannot be downloaded everywhere; this renders street scenes with a ray
+caster (numpy, CPU) from two KITTI-like rectified cameras and writes them exactly as
+KITTI lays out its object benchmark, so training, inference, evaluation and tests
+read them through the same code as real KITTI. See ``docs/synthetic.md``.
+
+Modules: ``camera`` (calibration, rays), ``textures``, ``shapes`` (object part
+models and materials), ``scene`` (scene description, random sampler), ``render``
+(ray casting one view), ``generate`` (labels, files, datasets, summaries).
+
+Main entry points::
+
+    generate_dataset(out, frames, seed=0, ...) -> stats dict   # what `tlnet synth` runs
+    render_frame(index, seed=0, width, height) -> SynthFrame   # one random frame in memory
+    render_scene(make_scene(types, boxes), width, height)      # a hand-built scene
+"""
+
+from .camera import camera_center, make_calib, pixel_rays
+from .generate import (
+    DIFFICULTY,
+    OCCLUSION_THRESHOLDS,
+    SynthFrame,
+    difficulty_of,
+    format_stats,
+    frame_rng,
+    generate_dataset,
+    make_contact_sheet,
+    make_labels,
+    occlusion_level,
+    render_frame,
+    render_scene,
+    write_frame,
+)
+from .render import View, render_view
+from .scene import Background, Scene, SceneObject, default_background, make_scene, sample_scene
+
+__all__ = [
+    "Background", "DIFFICULTY", "OCCLUSION_THRESHOLDS", "Scene", "SceneObject", "SynthFrame", "View",
+    "camera_center", "default_background", "difficulty_of", "format_stats", "frame_rng", "generate_dataset",
+    "make_calib", "make_contact_sheet", "make_labels", "make_scene", "occlusion_level", "pixel_rays",
+    "render_frame", "render_scene", "render_view", "sample_scene", "write_frame",
+]

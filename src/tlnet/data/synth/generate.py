@@ -1,0 +1,398 @@
+"""Frames in memory, KITTI files on disk, whole datasets in parallel, summaries.
+
+Label rules (KITTI's, applied to exact synthetic ground truth):
+
+* ``truncated``: fraction of the projected 3D box outside the image,
+  ``project_box3d_to_2d(box, P2, (W, H))`` (its second output).
+* ``occluded``: from the *visible fraction* ``v`` of the object in the left image =
+  pixels of the object in the final id buffer / pixels it covers when rendered
+  alone (inside the image, so truncation does not count as occlusion):
+  ``v >= 0.8 -> 0`` (fully visible), ``v >= 0.4 -> 1`` (partly occluded), else 2.
+* 2D box: ``project_box3d_to_2d`` of the 3D box, clipped to the image (as KITTI's
+  2D boxes relate to its 3D boxes).
+* Objects with no visible pixel in the left image are not labelled.
+* DontCare (KITTI's "too far / too small / unrecognisable" regions): depth z > 65 m,
+  or clipped 2D box height < 18 px (at 375 px image height; scaled with the
+  height), or visible fraction < 0.1. Line: ``DontCare -1 -1 -10 x1 y1 x2 y2 -1 -1
+  -1 -1000 -1000 -1000 -10``; DontCare lines come after the labelled objects.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...errors import TLNetError
+from ...geometry import alpha_from_ry, project_box3d_to_2d
+from ..kitti import Objects, atomic_write_text, format_calib, format_plane, write_labels
+from .camera import KITTI_HEIGHT, make_calib
+from .render import View, render_view
+from .scene import Scene, sample_scene
+
+OCCLUSION_THRESHOLDS = (0.8, 0.4)  # visible fraction >= 0.8 -> 0, >= 0.4 -> 1, else 2
+DONTCARE_MAX_DEPTH = 65.0
+DONTCARE_MIN_HEIGHT = 18.0  # px at KITTI_HEIGHT rows
+DONTCARE_MIN_VISIBLE = 0.1
+PNG_COMPRESS_LEVEL = 1  # fastest zlib level: images are 30% larger, written 4x faster
+SUBFOLDERS = ("image_2", "image_3", "calib", "label_2", "planes")
+# KITTI difficulty: (2D height must exceed, max occluded, max truncated), the same
+# rule as tlnet.evaluation.kitti (height > 40/25/25 px, as the AVOD/TLNet devkit)
+DIFFICULTY = {"easy": (40.0, 0, 0.15), "moderate": (25.0, 1, 0.30), "hard": (25.0, 2, 0.50)}
+DEPTH_BINS = np.arange(0.0, 90.0, 10.0)
+
+
+@dataclass
+class SynthFrame:
+    """One rendered frame (both views) and its KITTI labels.
+
+    Attributes:
+        scene: the :class:`Scene` rendered.
+        calib: :func:`make_calib` dict (P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo).
+        left, right: :class:`~tlnet.data.synth.render.View` of camera 2 / camera 3.
+        labels: :class:`~tlnet.data.kitti.Objects` exactly as written to label_2.
+        label_index: (M,) index into ``scene.objects`` of each label row.
+        visible_fraction: (N,) per scene object (0 when it covers no pixel).
+    """
+
+    scene: Scene
+    calib: dict
+    left: View
+    right: View
+    labels: Objects
+    label_index: np.ndarray
+    visible_fraction: np.ndarray
+
+    @property
+    def P2(self) -> np.ndarray:
+        return self.calib["P2"]
+
+    @property
+    def P3(self) -> np.ndarray:
+        return self.calib["P3"]
+
+    @property
+    def plane(self) -> np.ndarray:
+        return self.scene.plane
+
+
+def occlusion_level(visible_fraction) -> np.ndarray:
+    """KITTI occluded (0, 1, 2) from visible fractions (see module docstring)."""
+    v = np.asarray(visible_fraction, dtype=np.float64)
+    return np.where(v >= OCCLUSION_THRESHOLDS[0], 0, np.where(v >= OCCLUSION_THRESHOLDS[1], 1, 2)).astype(np.int64)
+
+
+def make_labels(scene: Scene, left: View, P2, width: int, height: int):
+    """KITTI labels of a rendered scene.
+
+    Returns:
+        (Objects, label_index (M,), visible_fraction (N,)).
+    """
+    n = len(scene.objects)
+    ids = left.ids
+    visible = np.bincount(ids[ids >= 0].astype(np.int64), minlength=n)[:n] if n else np.zeros(0, np.int64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where(left.coverage > 0, visible / np.maximum(left.coverage, 1), 0.0)
+    frac = np.minimum(frac, 1.0)
+    boxes = scene.boxes
+    box2d, trunc = project_box3d_to_2d(boxes, P2, (width, height))
+    min_h = DONTCARE_MIN_HEIGHT * height / KITTI_HEIGHT
+    keep, care = [], []
+    for i in range(n):
+        if visible[i] == 0 or not np.isfinite(box2d[i]).all():
+            continue
+        too_small = (box2d[i, 3] - box2d[i, 1]) < min_h
+        dont = boxes[i, 2] > DONTCARE_MAX_DEPTH or too_small or frac[i] < DONTCARE_MIN_VISIBLE
+        (care if dont else keep).append(i)
+    order = np.array(keep + care, dtype=np.int64)
+    m = len(order)
+    types = [scene.objects[i].type for i in keep] + ["DontCare"] * len(care)
+    labels = Objects(
+        types=types,
+        truncated=trunc[order].copy() if m else np.zeros(0),
+        occluded=occlusion_level(frac[order]) if m else np.zeros(0, np.int64),
+        alpha=alpha_from_ry(boxes[order, 6], boxes[order, 0], boxes[order, 2]) if m else np.zeros(0),
+        box2d=box2d[order].copy() if m else np.zeros((0, 4)),
+        boxes=boxes[order].copy() if m else np.zeros((0, 7)),
+    )
+    dc = np.arange(len(keep), m)
+    labels.truncated[dc] = -1
+    labels.occluded[dc] = -1
+    labels.alpha[dc] = -10
+    labels.boxes[dc] = [-1000, -1000, -1000, -1, -1, -1, -10]  # (x, y, z, h, w, l, ry)
+    return labels, order, frac
+
+
+def render_scene(scene: Scene, width: int = 1242, height: int = 375, calib: dict | None = None) -> SynthFrame:
+    """Render both views of ``scene`` and label it (the in-memory frame, for tests)."""
+    calib = make_calib(width, height) if calib is None else calib
+    left = render_view(scene, calib["P2"], width, height, view=0)
+    right = render_view(scene, calib["P3"], width, height, view=1)
+    labels, index, frac = make_labels(scene, left, calib["P2"], width, height)
+    return SynthFrame(scene, calib, left, right, labels, index, frac)
+
+
+def frame_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of frame ``index``: depends on (seed, index) only, not on workers."""
+    return np.random.default_rng([int(seed), int(index)])
+
+
+def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375) -> SynthFrame:
+    """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes)."""
+    calib = make_calib(width, height)
+    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height)
+    return render_scene(scene, width, height, calib)
+
+
+def _save_png(path: Path, image: np.ndarray, compress_level: int) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    Image.fromarray(image).save(tmp, format="PNG", compress_level=compress_level)
+    os.replace(tmp, path)
+
+
+def write_frame(root, frame_id: str, frame: SynthFrame, compress_level: int = PNG_COMPRESS_LEVEL) -> None:
+    """Write one frame under ``root/training/`` in the KITTI object layout."""
+    base = Path(root) / "training"
+    _save_png(base / "image_2" / f"{frame_id}.png", frame.left.image, compress_level)
+    _save_png(base / "image_3" / f"{frame_id}.png", frame.right.image, compress_level)
+    c = frame.calib
+    atomic_write_text(base / "calib" / f"{frame_id}.txt",
+                      format_calib({k: c[k] for k in ("P0", "P1", "P2", "P3")}, c["R0_rect"],
+                                   c["Tr_velo_to_cam"], c["Tr_imu_to_velo"]))
+    write_labels(base / "label_2" / f"{frame_id}.txt", frame.labels)
+    atomic_write_text(base / "planes" / f"{frame_id}.txt", format_plane(frame.plane))
+
+
+def _label_summary(labels: Objects) -> list:
+    """Per-label tuples (type, height, occluded, truncated, z) rounded as in the file."""
+    out = []
+    for i, typ in enumerate(labels.types):
+        b = np.round(labels.box2d[i], 2)
+        out.append((typ, float(b[3] - b[1]), int(labels.occluded[i]), round(float(labels.truncated[i]), 2),
+                    round(float(labels.boxes[i, 2]), 2)))
+    return out
+
+
+def _work(job):
+    root, index, seed, width, height = job
+    frame = render_frame(index, seed, width, height)
+    write_frame(root, f"{index:06d}", frame)
+    return index, _label_summary(frame.labels)
+
+
+def difficulty_of(height, occluded, truncated) -> list:
+    """Names of the KITTI difficulties (nested) an object with these values counts in."""
+    return [name for name, (h, o, t) in DIFFICULTY.items() if height > h and occluded <= o and truncated <= t]
+
+
+def summarise(per_frame: list, width: int, height: int, seed: int, n_train: int) -> dict:
+    """Dataset statistics from per-frame label summaries (see ``_label_summary``)."""
+    classes: dict = {}
+    diff = {k: 0 for k in DIFFICULTY}
+    occ = {"0": 0, "1": 0, "2": 0}
+    depth = np.zeros(len(DEPTH_BINS) - 1, dtype=np.int64)
+    no_cars = 0
+    for labels in per_frame:
+        cars = 0
+        for typ, h, o, t, z in labels:
+            classes[typ] = classes.get(typ, 0) + 1
+            if typ != "Car":
+                continue
+            cars += 1
+            occ[str(o)] += 1
+            for d in difficulty_of(h, o, t):
+                diff[d] += 1
+            depth += np.histogram([z], DEPTH_BINS)[0]
+        no_cars += cars == 0
+    return {
+        "frames": len(per_frame), "train": n_train, "val": len(per_frame) - n_train,
+        "width": width, "height": height, "seed": seed,
+        "objects": dict(sorted(classes.items())),
+        "car_difficulty": diff,
+        "car_occluded": occ,
+        "car_depth_histogram": {f"{int(a)}-{int(b)}": int(c) for a, b, c in zip(DEPTH_BINS[:-1], DEPTH_BINS[1:], depth)},
+        "frames_without_cars": int(no_cars),
+        "cars_per_frame": round(classes.get("Car", 0) / max(len(per_frame), 1), 3),
+    }
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise TLNetError("output path exists and is not a folder", out)
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise TLNetError("output folder is not empty; pass --force to overwrite it", out)
+        # remove only what this generator writes, never the whole folder
+        for sub in SUBFOLDERS:
+            shutil.rmtree(out / "training" / sub, ignore_errors=True)
+        for name in ("train", "val", "trainval"):
+            (out / "ImageSets" / f"{name}.txt").unlink(missing_ok=True)
+        for name in ("stats.json", "contact_sheet.png"):
+            (out / name).unlink(missing_ok=True)
+    for sub in SUBFOLDERS:
+        (out / "training" / sub).mkdir(parents=True, exist_ok=True)
+    (out / "ImageSets").mkdir(parents=True, exist_ok=True)
+
+
+def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5, width: int = 1242,
+                     height: int = 375, workers: int | None = None, force: bool = False,
+                     progress: bool = True, contact_sheet: bool = True) -> dict:
+    """Write a synthetic stereo dataset in the KITTI object layout.
+
+    Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
+    ``out/ImageSets/{train,val,trainval}.txt`` (train = the first
+    ``frames - round(frames * val_fraction)`` ids, val = the rest), ``out/stats.json``
+    and ``out/contact_sheet.png``. Frame i depends only on (seed, i): the output is
+    byte-identical for any ``workers``.
+
+    Args:
+        workers: processes (default ``os.cpu_count()``); 1 renders in this process.
+        force: overwrite a non-empty ``out`` (only this generator's files are removed).
+
+    Returns:
+        The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
+
+    Raises:
+        TLNetError: bad arguments, or a non-empty ``out`` without ``force``.
+    """
+    if int(frames) < 1:
+        raise TLNetError(f"--frames must be at least 1, got {frames}")
+    if not 0.0 <= float(val_fraction) <= 1.0:
+        raise TLNetError(f"--val-fraction must be in [0, 1], got {val_fraction}")
+    if width < 32 or height < 16:
+        raise TLNetError(f"image size {width}x{height} is too small (at least 32x16)")
+    workers = os.cpu_count() or 1 if workers is None else int(workers)
+    if workers < 1:
+        raise TLNetError(f"--workers must be at least 1, got {workers}")
+    out = Path(out)
+    _prepare_out(out, force)
+    frames = int(frames)
+    jobs = [(str(out), i, int(seed), int(width), int(height)) for i in range(frames)]
+    per_frame: list = [None] * frames
+    start = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=frames, desc="synth", unit="frame")
+    try:
+        if workers == 1 or frames == 1:
+            results = map(_work, jobs)
+            pool = None
+        else:
+            import multiprocessing as mp
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            pool = ctx.Pool(min(workers, frames))
+            results = pool.imap_unordered(_work, jobs, chunksize=max(1, min(8, frames // (8 * workers))))
+        for index, summary in results:
+            per_frame[index] = summary
+            if bar is not None:
+                bar.update(1)
+        if pool is not None:
+            pool.close()
+            pool.join()
+    finally:
+        if bar is not None:
+            bar.close()
+    seconds = time.perf_counter() - start
+    n_val = int(round(frames * float(val_fraction)))
+    n_train = frames - n_val
+    ids = [f"{i:06d}" for i in range(frames)]
+    atomic_write_text(out / "ImageSets" / "train.txt", "".join(i + "\n" for i in ids[:n_train]))
+    atomic_write_text(out / "ImageSets" / "val.txt", "".join(i + "\n" for i in ids[n_train:]))
+    atomic_write_text(out / "ImageSets" / "trainval.txt", "".join(i + "\n" for i in ids))
+    stats = summarise(per_frame, width, height, int(seed), n_train)
+    atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
+    if contact_sheet:
+        # show busy frames: the first four with at least two labelled cars
+        busy = [i for i, lab in enumerate(per_frame) if sum(t == "Car" for t, *_ in lab) >= 2][:4]
+        busy += [i for i in range(frames) if i not in busy][: 4 - len(busy)]
+        make_contact_sheet(out, [ids[i] for i in sorted(busy)], out / "contact_sheet.png")
+    return dict(stats, seconds=round(seconds, 3), frames_per_second=round(frames / max(seconds, 1e-9), 3))
+
+
+_CLASS_COLOURS = {"Car": (0, 255, 0), "Van": (0, 200, 255), "Pedestrian": (255, 60, 60),
+                  "Cyclist": (255, 200, 0), "Misc": (200, 0, 255), "DontCare": (150, 150, 150)}
+
+
+def _draw_boxes(draw, labels: Objects, P, scale: float, with_2d: bool) -> None:
+    from ...geometry import box3d_corners
+    from ...geometry.camera import BOX_EDGES
+
+    for i, typ in enumerate(labels.types):
+        colour = _CLASS_COLOURS.get(typ, (255, 255, 255))
+        if with_2d:
+            x1, y1, x2, y2 = (float(v) * scale for v in labels.box2d[i])
+            draw.rectangle([x1, y1, x2, y2], outline=colour if typ == "DontCare" else (255, 255, 255))
+        if typ == "DontCare":
+            continue
+        corners = box3d_corners(labels.boxes[i:i + 1])[0]
+        if (corners[:, 2] < 0.5).any():
+            continue
+        uv = (corners @ P[:, :3].T + P[:, 3])
+        uv = uv[:, :2] / uv[:, 2:3] * scale
+        for e0, e1 in BOX_EDGES:
+            draw.line([tuple(uv[e0]), tuple(uv[e1])], fill=colour, width=1)
+        # front face marker: corners 0, 1, 5, 4 are at +l/2 (the heading)
+        draw.line([tuple(uv[0]), tuple(uv[5])], fill=colour, width=1)
+        draw.line([tuple(uv[1]), tuple(uv[4])], fill=colour, width=1)
+
+
+def make_contact_sheet(root, frame_ids, path, scale: float = 0.5) -> None:
+    """A PNG of left/right pairs (rows) with labels drawn, read back from the files.
+
+    Left: 2D label boxes (white) and 3D boxes (class colour, crossed front face);
+    right: the same 3D boxes projected with P3. Reading the written files (not the
+    in-memory frame) makes the sheet a check of the whole file round trip.
+    """
+    from PIL import Image, ImageDraw
+
+    from ..kitti import load_image, read_calib, read_labels
+
+    base = Path(root) / "training"
+    rows = []
+    for fid in frame_ids:
+        calib = read_calib(base / "calib" / f"{fid}.txt")
+        labels = read_labels(base / "label_2" / f"{fid}.txt")
+        pair = []
+        for folder, P, with_2d in (("image_2", calib.P2, True), ("image_3", calib.P3, False)):
+            img = Image.fromarray(load_image(base / folder / f"{fid}.png"))
+            img = img.resize((max(1, int(img.width * scale)), max(1, int(img.height * scale))), Image.BILINEAR)
+            draw = ImageDraw.Draw(img)
+            _draw_boxes(draw, labels, P, scale, with_2d)
+            draw.text((4, 2), f"{fid} {'left' if with_2d else 'right'}", fill=(255, 255, 0))
+            pair.append(img)
+        rows.append(pair)
+    if not rows:
+        return
+    w, h = rows[0][0].width, rows[0][0].height
+    sheet = Image.new("RGB", (2 * w + 4, len(rows) * (h + 4)), (0, 0, 0))
+    for r, (left, right) in enumerate(rows):
+        sheet.paste(left, (0, r * (h + 4)))
+        sheet.paste(right, (w + 4, r * (h + 4)))
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp{os.getpid()}")
+    sheet.save(tmp, format="PNG", compress_level=6)
+    os.replace(tmp, path)
+
+
+def format_stats(stats: dict) -> str:
+    """Human-readable summary lines of :func:`generate_dataset`'s result."""
+    lines = [f"frames: {stats['frames']} (train {stats['train']}, val {stats['val']}), "
+             f"{stats['width']}x{stats['height']}, seed {stats['seed']}"]
+    if "seconds" in stats:
+        lines[0] += f", {stats['seconds']:.1f} s ({stats['frames_per_second']:.2f} frames/s)"
+    lines.append("objects: " + (", ".join(f"{k} {v}" for k, v in stats["objects"].items()) or "none"))
+    d = stats["car_difficulty"]
+    lines.append(f"Car difficulty (nested): easy {d['easy']}, moderate {d['moderate']}, hard {d['hard']}")
+    o = stats["car_occluded"]
+    lines.append(f"Car occluded: 0: {o['0']}, 1: {o['1']}, 2: {o['2']}; "
+                 f"frames without cars: {stats['frames_without_cars']}; cars/frame {stats['cars_per_frame']}")
+    lines.append("Car depth (m): " + ", ".join(f"{k} {v}" for k, v in stats["car_depth_histogram"].items()))
+    return "\n".join(lines)

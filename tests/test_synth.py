@@ -1,0 +1,277 @@
+"""Synthetic stereo scenes (tlnet synth): files, determinism, labels vs pixels, stereo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tlnet.cli import main as cli_main
+from tlnet.data.dataset import KittiDataset
+from tlnet.data.kitti import read_calib, read_labels, read_plane
+from tlnet.data.synth import (
+    OCCLUSION_THRESHOLDS,
+    generate_dataset,
+    make_calib,
+    make_scene,
+    occlusion_level,
+    render_frame,
+    render_scene,
+)
+from tlnet.errors import TLNetError
+from tlnet.geometry import DEFAULT_PLANE, plane_y, project_box3d_to_2d, stereo_baseline
+
+W, H = 320, 96  # small frames keep the whole file fast
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth") / "ds"
+    stats = generate_dataset(root, 6, seed=3, width=W, height=H, workers=1, progress=False)
+    return root, stats
+
+
+# ---------------------------------------------------------------------- calibration
+
+def test_calib_is_kitti_like():
+    c = make_calib()
+    P2, P3 = c["P2"], c["P3"]
+    assert P2[0, 0] == pytest.approx(721.5377)
+    assert (P2[0, 2], P2[1, 2]) == pytest.approx((609.5593, 172.854))
+    assert P2[0, 3] == pytest.approx(44.857, abs=1e-3)
+    assert P3[0, 3] == pytest.approx(-339.524, abs=1e-3)
+    assert stereo_baseline(P2, P3) == pytest.approx(0.5327, abs=1e-3)
+    small = make_calib(621, 375 // 2)
+    assert small["P2"][0, 0] == pytest.approx(721.5377 / 2)
+    assert small["P2"][1, 2] == pytest.approx(172.854 * (375 // 2) / 375)
+    assert stereo_baseline(small["P2"], small["P3"]) == pytest.approx(stereo_baseline(P2, P3))
+    # KITTI's velodyne -> camera axes: x_cam = -y_velo, y_cam = -z_velo, z_cam = x_velo
+    R = c["Tr_velo_to_cam"][:, :3]
+    assert np.allclose(R, [[0, -1, 0], [0, 0, -1], [1, 0, 0]])
+
+
+# ------------------------------------------------------------------ files, determinism
+
+def test_layout_and_read_back(dataset):
+    root, stats = dataset
+    for sub in ("image_2", "image_3", "calib", "label_2", "planes"):
+        assert sorted(p.name for p in (root / "training" / sub).iterdir())[0].startswith("000000")
+        assert len(list((root / "training" / sub).iterdir())) == 6
+    assert (root / "contact_sheet.png").is_file() and (root / "stats.json").is_file()
+    assert stats["frames"] == 6 and stats["train"] == 3 and stats["val"] == 3
+    train = KittiDataset(root, "train", stereo=True)
+    val = KittiDataset(root, "val", stereo=True)
+    assert train.ids == ["000000", "000001", "000002"] and val.ids == ["000003", "000004", "000005"]
+    assert len(KittiDataset(root, "trainval", stereo=True)) == 6
+    for frame in list(train) + list(val):
+        mem = render_frame(int(frame.frame_id), seed=3, width=W, height=H)
+        assert frame.image_size == (W, H)
+        assert np.array_equal(frame.left, mem.left.image) and np.array_equal(frame.right, mem.right.image)
+        assert np.allclose(frame.P2, mem.P2) and np.allclose(frame.P3, mem.P3)
+        assert np.allclose(frame.plane, mem.plane, atol=1e-6)
+        lab = frame.labels
+        assert lab.types == mem.labels.types
+        assert np.allclose(lab.box2d, mem.labels.box2d, atol=0.0051)
+        assert np.allclose(lab.boxes, mem.labels.boxes, atol=0.0051)
+        assert np.array_equal(lab.occluded, mem.labels.occluded)
+        assert np.allclose(lab.truncated, mem.labels.truncated, atol=0.0051)
+
+
+def test_same_seed_same_bytes_any_workers(tmp_path, dataset):
+    root, _ = dataset
+    again = tmp_path / "again"
+    generate_dataset(again, 6, seed=3, width=W, height=H, workers=2, progress=False)
+    assert _files(root) == _files(again)
+
+
+def test_different_seeds_differ(tmp_path):
+    a = render_frame(0, seed=0, width=W, height=H)
+    b = render_frame(0, seed=1, width=W, height=H)
+    assert not np.array_equal(a.left.image, b.left.image)
+    assert not np.array_equal(a.scene.boxes, b.scene.boxes) or a.labels.types != b.labels.types
+    # frames of one seed differ from each other too
+    assert not np.array_equal(a.left.image, render_frame(1, seed=0, width=W, height=H).left.image)
+
+
+def test_refuses_non_empty_folder(tmp_path, capsys):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    code = cli_main(["synth", "--out", str(out), "--frames", "1", "--width", "64", "--height", "32",
+                     "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and "not empty" in err and "--force" in err
+    with pytest.raises(TLNetError):
+        generate_dataset(out, 1, width=64, height=32, progress=False)
+    # --force overwrites our files only
+    code = cli_main(["synth", "--out", str(out), "--frames", "1", "--width", "64", "--height", "32",
+                     "--no-progress", "--force", "--workers", "1"])
+    assert code == 0 and (out / "keep.txt").read_text() == "mine"
+    assert (out / "training" / "image_2" / "000000.png").is_file()
+
+
+def test_bad_arguments():
+    with pytest.raises(TLNetError):
+        generate_dataset("/nonexistent/never", 0, progress=False)
+    with pytest.raises(TLNetError):
+        generate_dataset("/nonexistent/never", 1, val_fraction=1.5, progress=False)
+
+
+# ------------------------------------------------------------------- labels vs pixels
+
+def _labelled(frame):
+    """(label row, scene index) of non-DontCare labels."""
+    return [(r, i) for r, i in enumerate(frame.label_index) if frame.labels.types[r] != "DontCare"]
+
+
+@pytest.mark.parametrize("index", range(8))
+def test_boxes_cover_pixels_and_match_projection(index):
+    frame = render_frame(index, seed=11, width=W, height=H)
+    boxes = frame.scene.boxes
+    # every object stands on this frame's ground plane
+    if len(boxes):
+        assert np.allclose(boxes[:, 1], plane_y(frame.plane, boxes[:, 0], boxes[:, 2]))
+    full, _ = project_box3d_to_2d(boxes, frame.P2)
+    for view, P in ((frame.left, frame.P2), (frame.right, frame.P3)):
+        unclipped, _ = project_box3d_to_2d(boxes, P)
+        for i in range(len(boxes)):
+            rows, cols = np.nonzero(view.ids == i)
+            if not len(rows):
+                continue
+            x1, y1, x2, y2 = unclipped[i]
+            assert cols.min() >= x1 - 1e-3 and cols.max() <= x2 + 1e-3
+            assert rows.min() >= y1 - 1e-3 and rows.max() <= y2 + 1e-3
+    box2d, trunc = project_box3d_to_2d(boxes, frame.P2, (W, H))
+    for r, i in _labelled(frame):
+        assert np.allclose(frame.labels.box2d[r], box2d[i], atol=1e-9)
+        assert frame.labels.truncated[r] == pytest.approx(trunc[i])
+        assert frame.labels.occluded[r] == occlusion_level(frame.visible_fraction[i])
+        assert (frame.left.ids == i).any()
+    # objects without a single visible pixel are never labelled
+    for i in range(len(boxes)):
+        if not (frame.left.ids == i).any():
+            assert i not in frame.label_index
+
+
+def test_dontcare_lines(tmp_path):
+    for index in range(30):
+        frame = render_frame(index, seed=5, width=W, height=H)
+        if "DontCare" in frame.labels.types:
+            break
+    else:
+        pytest.fail("no DontCare in 30 frames")
+    from tlnet.data.synth import write_frame
+    write_frame(tmp_path, "000000", frame)
+    lines = (tmp_path / "training" / "label_2" / "000000.txt").read_text().splitlines()
+    dc = [ln.split() for ln in lines if ln.startswith("DontCare")]
+    assert dc
+    for tok in dc:
+        assert tok[1:4] == ["-1.00", "-1", "-10.00"]
+        assert tok[8:] == ["-1.00", "-1.00", "-1.00", "-1000.00", "-1000.00", "-1000.00", "-10.00"]
+    # DontCare lines come last, as in KITTI
+    types = [ln.split()[0] for ln in lines]
+    assert types == sorted(types, key=lambda t: t == "DontCare")
+    read_labels(tmp_path / "training" / "label_2" / "000000.txt")
+    read_calib(tmp_path / "training" / "calib" / "000000.txt")
+    read_plane(tmp_path / "training" / "planes" / "000000.txt")
+
+
+# -------------------------------------------------------------------- hand-built scenes
+
+def _scene(types, boxes, **kw):
+    return make_scene(types, np.array(boxes, dtype=float), place_on_plane=True, **kw)
+
+
+def test_stereo_shift_is_f_b_over_z():
+    # a fronto-parallel car (ry = 0: its side faces the camera at depth z - w/2)
+    z, w = 12.0, 1.6
+    scene = _scene(["Car"], [[1.0, 0, z, 1.5, w, 4.0, 0.0]])
+    fr = render_scene(scene, W, H)
+    f = fr.P2[0, 0]
+    b = stereo_baseline(fr.P2, fr.P3)
+    _, cl = np.nonzero(fr.left.ids == 0)
+    _, cr = np.nonzero(fr.right.ids == 0)
+    assert len(cl) > 500 and len(cr) > 500
+    shift = cl.mean() - cr.mean()
+    assert shift == pytest.approx(f * b / (z - w / 2), abs=0.5)
+    # per pixel: a left pixel at depth d reappears d = f*b/depth columns left in the right view
+    rows, cols = np.nonzero(fr.left.ids == 0)
+    depth = fr.left.depth[rows, cols]
+    target = np.round(cols - f * b / depth).astype(int)
+    ok = (target >= 0) & (target < W)
+    same = fr.right.ids[rows[ok], target[ok]] == 0
+    assert same.mean() > 0.97
+
+
+def test_stereo_consistency_random_frames():
+    for index in range(4):
+        fr = render_frame(index, seed=21, width=W, height=H)
+        f, b = fr.P2[0, 0], stereo_baseline(fr.P2, fr.P3)
+        obj = fr.left.ids >= 0
+        if obj.sum() < 100:
+            continue
+        rows, cols = np.nonzero(obj)
+        target = np.round(cols - f * b / fr.left.depth[rows, cols]).astype(int)
+        ok = (target >= 0) & (target < W)
+        agree = fr.right.ids[rows[ok], target[ok]] == fr.left.ids[rows[ok], cols[ok]]
+        assert agree.mean() > 0.9  # the rest: pixels occluded in the other view
+
+
+def test_fully_hidden_car_is_not_labelled():
+    # a tall van right in front hides a car far behind it
+    scene = _scene(["Van", "Car"], [[0.0, 0, 8.0, 2.6, 1.9, 5.5, 0.0], [0.2, 0, 25.0, 1.5, 1.6, 3.9, 0.3]])
+    fr = render_scene(scene, W, H)
+    assert fr.left.coverage[1] > 0  # it would be seen alone...
+    assert not (fr.left.ids == 1).any()  # ...but no pixel survives
+    assert list(fr.label_index) == [0] and fr.labels.types == ["Van"]
+    assert fr.labels.occluded[0] == 0
+
+
+def test_partial_occlusion_levels():
+    far = [0.9, 0, 20.0, 1.5, 1.6, 4.0, 0.0]
+    alone = render_scene(_scene(["Car"], [far]), W, H)
+    alone_px = alone.left.coverage[0]
+    assert abs((alone.left.ids == 0).sum() - alone_px) <= 0.02 * alone_px  # nothing hides it
+    assert alone.labels.occluded[0] == 0
+    levels, labelled = [], []
+    for x_front in (-2.6, -1.2, -0.2, 0.1, 0.6, 0.9):
+        scene = _scene(["Car", "Car"], [far, [x_front, 0, 9.0, 1.6, 1.7, 4.2, 0.0]])
+        fr = render_scene(scene, W, H)
+        # object 0 has the same model as when alone, so its coverage is the same
+        assert fr.left.coverage[0] == alone_px
+        frac = (fr.left.ids == 0).sum() / alone_px
+        assert fr.visible_fraction[0] == pytest.approx(frac)
+        if frac == 0:
+            assert 0 not in fr.label_index
+            levels.append(None)
+            continue
+        level = 0 if frac >= OCCLUSION_THRESHOLDS[0] else 1 if frac >= OCCLUSION_THRESHOLDS[1] else 2
+        row = list(fr.label_index).index(0)
+        if fr.labels.types[row] != "DontCare":
+            assert fr.labels.occluded[row] == level
+            labelled.append(level)
+        levels.append(level)
+    # fully visible, partly and largely occluded, barely visible (DontCare), hidden
+    assert set(labelled) == {0, 1, 2} and None in levels, levels
+
+
+def test_half_outside_image_is_truncated_half():
+    calib = make_calib(W, H)
+    P2 = calib["P2"]
+    f, cx, tx = P2[0, 0], P2[0, 2], P2[0, 3]
+    z = 10.0
+    # fronto-parallel car whose 2D box centre sits on the left image border (u = 0)
+    x = ((0.0 - cx) * (z - 0.8) - tx) / f
+    for _ in range(5):  # perspective shifts the box centre a little: refine x
+        box = np.array([[x, plane_y(DEFAULT_PLANE, x, z), z, 1.5, 1.6, 4.0, 0.0]])
+        b, _ = project_box3d_to_2d(box, P2)
+        x -= (b[0, 0] + b[0, 2]) / 2 * (z - 0.8) / f
+    fr = render_scene(_scene(["Car"], [[x, 0, z, 1.5, 1.6, 4.0, 0.0]]), W, H, calib)
+    assert fr.labels.types == ["Car"]
+    assert fr.labels.truncated[0] == pytest.approx(0.5, abs=0.03)
+    assert fr.labels.box2d[0, 0] == 0.0
+    assert fr.labels.occluded[0] == 0  # truncation is not occlusion
