@@ -47,7 +47,7 @@ class ModelConfig:
     anchor_lateral: tuple = (-40.0, 40.0)  # x range before the frustum test
     anchor_min_depth: float = 1.0  # anchors nearer than this (centre depth) are dropped
     anchor_size: tuple = (1.53, 1.63, 3.88)  # (h, w, l) class mean; recomputed from the training labels
-    max_anchors: int = 20000  # cap after the objectness filter (highest probability first)
+    max_anchors: int = 60000  # cap after the objectness filter (highest probability first)
     # -- RPN
     rpn_roi_size: int = 5
     rpn_fc: int = 256
@@ -128,9 +128,9 @@ def _cpu() -> Config:
     m.refine_fc_layers = 2
     m.refine_batch = 256
     m.rpn_batch = 256
-    m.max_anchors = 8000
+    m.max_anchors = 12000
     t = c.train
-    t.stage_iters = (400, 800, 2000, 400)
+    t.stage_iters = (300, 600, 1400, 300)  # ~30 min for stereo on 2 cores (docs/results.md)
     t.lr = 1e-3
     t.sgd_lr = 1e-3
     t.weight_decay = 1e-5

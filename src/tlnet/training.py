@@ -209,7 +209,7 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         if done % cfg.train.log_every == 0 or done == stop:
             bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in smoothed.items()}})
             _log_row(out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
-                                           **{k: f"{float(losses.get(k, 0.0)):.5f}" for k in (
+                                           **{k: f"{float(losses.get(k, torch.zeros(())).detach()):.5f}" for k in (
                                                "objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box",
                                                "refine_ori")}})
         if done % cfg.train.checkpoint_every == 0 or done == stop:

@@ -163,7 +163,10 @@ class TLNet(nn.Module):
             keep = p >= cfg.objectness_fallback
         idx = np.flatnonzero(keep)
         if len(idx) > cfg.max_anchors:
-            idx = idx[np.argsort(-p[idx], kind="stable")[: cfg.max_anchors]]
+            # most probable first; saturated probabilities (many exactly 1.0) are ordered by a
+            # fixed pseudo-random key, so the cap never favours near or yaw-0 anchors
+            tiebreak = np.random.default_rng(len(pool)).random(len(pool))[idx]
+            idx = idx[np.lexsort((tiebreak, -p[idx]))[: cfg.max_anchors]]
         return pool[np.sort(idx)]
 
     def proposals(self, anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor) -> tuple:

@@ -1,0 +1,89 @@
+"""Mono vs stereo (the paper's three tables) and the fusion ablation (its reweighting table).
+
+Every row is trained with the same data, seed, preset and schedule, evaluated on the
+same split with ``tlnet eval``'s code, and printed as Markdown tables (R11, as the paper):
+
+    python benchmarks/experiments.py --data data/synth --out runs/exp \
+        --rows mono,stereo,add,concat [--preset cpu] [--set key=value ...]
+
+Rows: ``mono`` (baseline), ``stereo`` (TLNet, coherence reweighting), ``add`` and
+``concat`` (stereo with plain addition / concatenation in both stages). A row whose
+``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
+after an interruption (training itself resumes with ``tlnet train --resume``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROWS = {
+    "mono": ["--mode", "mono"],
+    "stereo": ["--mode", "stereo"],
+    "add": ["--mode", "stereo", "--set", "model.fusion_rpn=add", "--set", "model.fusion_refine=add"],
+    "concat": ["--mode", "stereo", "--set", "model.fusion_rpn=concat", "--set", "model.fusion_refine=concat"],
+}
+TABLES = (("3d", ("0.3", "0.5", "0.7"), "AP_3D (IoU)"), ("bev", ("0.3", "0.5", "0.7"), "AP_BEV (IoU)"),
+          ("loc", ("2.0", "1.0", "0.5"), "AP_LOC (m)"))
+
+
+def run(cmd: list) -> float:
+    print("+ " + " ".join(cmd), flush=True)
+    t = time.time()
+    subprocess.run(cmd, check=True)
+    return time.time() - t
+
+
+def table(results: dict, metric: str, thresholds, title: str, key: str = "R11") -> str:
+    head = "| row | " + " | ".join(f"{title.split()[0]}@{t} E / M / H" for t in thresholds) + " |"
+    lines = [head, "|---|" + "---|" * len(thresholds)]
+    for name, res in results.items():
+        cells = []
+        for t in thresholds:
+            v = res["Car"][metric][t][key]
+            cells.append(f"{v['easy']:.2f} / {v['moderate']:.2f} / {v['hard']:.2f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--rows", default="mono,stereo")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--val-split", default="val")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args()
+    tlnet = [sys.executable, "-m", "tlnet"]
+    out = Path(args.out)
+    results, timing = {}, {}
+    for name in args.rows.split(","):
+        run_dir = out / name
+        ckpt, ev = run_dir / "final.pt", run_dir / "eval.json"
+        if not (ckpt.exists() and ev.exists()):
+            extra = sum((["--set", s] for s in args.overrides), [])
+            resume = ["--resume"] if (run_dir / "last.pt").exists() else []
+            t_train = run(tlnet + ["train", "--data", args.data, "--split", args.split, "--preset", args.preset,
+                                   "--out", str(run_dir), "--no-progress"] + ROWS[name] + extra + resume)
+            t_infer = run(tlnet + ["infer", "--checkpoint", str(ckpt), "--data", args.data, "--split", args.val_split,
+                                   "--out", str(run_dir / "results"), "--no-progress"])
+            run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),
+                         "--result-dir", str(run_dir / "results"),
+                         "--split", str(Path(args.data) / "ImageSets" / f"{args.val_split}.txt"), "--json", str(ev)])
+            timing[name] = {"train_s": round(t_train), "infer_s": round(t_infer)}
+        results[name] = json.loads(ev.read_text())
+    print(f"\nCar, {args.val_split} split, R11 (easy / moderate / hard)\n")
+    for metric, thresholds, title in TABLES:
+        print(table(results, metric, thresholds, title) + "\n")
+    if timing:
+        print("wall time (s): " + json.dumps(timing))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,25 @@
+import numpy as np
+from PIL import Image
+
+from tlnet.viz import box_edges_2d, save_detection_figure
+
+from conftest import P2_KITTI, P3_KITTI
+
+
+def test_box_edges_project_and_clip():
+    box = np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0]])
+    segs = box_edges_2d(box, P2_KITTI)
+    assert len(segs) == 12 and np.isfinite(np.array(segs)).all()
+    behind = np.array([[0.0, 1.6, -10.0, 1.5, 1.6, 3.9, 0.0]])
+    assert box_edges_2d(behind, P2_KITTI) == []
+    straddling = np.array([[0.0, 1.6, 0.5, 1.5, 1.6, 3.9, np.pi / 2]])  # z from -1.45 to 2.45
+    segs = box_edges_2d(straddling, P2_KITTI)
+    assert 0 < len(segs) <= 12 and np.isfinite(np.array(segs)).all()
+
+
+def test_detection_figure_is_a_png(tmp_path):
+    img = np.full((375, 1242, 3), 90, np.uint8)
+    gt = np.array([[0.0, 1.6, 15.0, 1.5, 1.6, 3.9, 0.3]])
+    path = save_detection_figure(tmp_path / "f.png", img, P2_KITTI, img, P3_KITTI, gt=gt, pred=gt + 0.2, scores=[0.9])
+    with Image.open(path) as im:
+        assert im.format == "PNG" and im.size[0] > 800
