@@ -129,6 +129,7 @@ def _cpu() -> Config:
     m.refine_batch = 256
     m.rpn_batch = 256
     m.max_anchors = 12000
+    m.dropout = 0.2  # short schedules learn faster with less dropout
     t = c.train
     t.stage_iters = (300, 600, 1400, 300)  # ~30 min for stereo on 2 cores (docs/results.md)
     t.lr = 1e-3

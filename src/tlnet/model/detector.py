@@ -79,6 +79,15 @@ def make_input(frame, cfg: ModelConfig) -> FrameInput:
                       frame.plane, gt.boxes, gt.box2d, frame.frame_id)
 
 
+def _balanced_ce(logits, labels):
+    """Cross-entropy averaged over positives and over negatives separately, then summed
+    (the official code's loss): a batch with few positives still learns them."""
+    ce = F.cross_entropy(logits, labels, reduction="none")
+    pos = labels > 0
+    loss = ce[~pos].mean() if (~pos).any() else ce.sum() * 0
+    return loss + ce[pos].mean() if pos.any() else loss
+
+
 def _smooth_l1(pred, target):
     return F.smooth_l1_loss(pred, target, beta=SMOOTH_L1_BETA, reduction="none").sum(dim=1).mean()
 
@@ -233,7 +242,7 @@ class TLNet(nn.Module):
         s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size, cfg.fusion_rpn))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1
-        losses["rpn_cls"] = F.cross_entropy(s_logits, labels)
+        losses["rpn_cls"] = _balanced_ce(s_logits, labels)
         if len(pos_idx):
             t = encode_rpn(a_aa[pos_idx], to_axis_aligned(gt)[best[pos_idx]])
             losses["rpn_reg"] = RPN_REG_WEIGHT * _smooth_l1(s_deltas[: len(pos_idx)],
@@ -263,7 +272,7 @@ class TLNet(nn.Module):
         cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, cfg.refine_roi_size, cfg.fusion_refine))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
-        losses["refine_cls"] = F.cross_entropy(cls, labels)
+        losses["refine_cls"] = _balanced_ce(cls, labels)
         if len(pos_idx):
             t = torch.from_numpy(encode_refine(props[pos_idx], gt[best[pos_idx]], cfg.orientation)).float().to(self.device)
             losses["refine_box"] = REFINE_BOX_WEIGHT * _smooth_l1(box[: len(pos_idx)], t[:, :6])
