@@ -23,3 +23,16 @@ def test_detection_figure_is_a_png(tmp_path):
     path = save_detection_figure(tmp_path / "f.png", img, P2_KITTI, img, P3_KITTI, gt=gt, pred=gt + 0.2, scores=[0.9])
     with Image.open(path) as im:
         assert im.format == "PNG" and im.size[0] > 800
+
+
+def test_detect_without_model_says_how_to_get_one(tmp_path, monkeypatch, capsys):
+    from tlnet.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    img = tmp_path / "l.png"
+    Image.fromarray(np.zeros((20, 40, 3), np.uint8)).save(img)
+    calib = tmp_path / "c.txt"
+    calib.write_text("P2: " + " ".join(map(str, P2_KITTI.ravel())) + "\n")
+    assert main(["detect", "--left", str(img), "--calib", str(calib)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tlnet detect: error: no --checkpoint given") and "tlnet demo" in err and "\n" not in err
