@@ -129,6 +129,11 @@ def _cpu() -> Config:
     m.refine_batch = 256
     m.rpn_batch = 256
     m.max_anchors = 12000
+    # keep the paper's geometry in original-image terms at 1/3 of its resolution: the
+    # 1.8-cell radius (57.6 px at 384x1248) becomes 0.6 cells of the 4x13 grid, and a
+    # 0.5 m anchor stride keeps the anchors that pass the objectness filter under the cap
+    m.objectness_radius = 0.6
+    m.anchor_stride = 0.5
     m.dropout = 0.2  # short schedules learn faster with less dropout
     t = c.train
     t.stage_iters = (300, 600, 1400, 300)  # ~30 min for stereo on 2 cores (docs/results.md)
