@@ -215,3 +215,25 @@ def test_inference_writes_kitti_files_the_evaluator_reads(scene, tmp_path):
     code = main(["eval", "--label-dir", str(scene / "training" / "label_2"), "--result-dir", str(tmp_path / "res"),
                  "--json", str(tmp_path / "ap.json")])
     assert code == 0 and (tmp_path / "ap.json").exists()
+
+
+def test_perfect_objectness_keeps_an_anchor_for_every_car(scene):
+    """With the ground-truth objectness map as prediction, the anchors that survive the
+    filter and the max_anchors cap still contain a positive (BEV IoU >= 0.5) for each car."""
+    from tlnet.model.anchors import iou_bev_axis_aligned
+    from tlnet.model.detector import CELL
+
+    cfg = make_config("cpu", mode="mono").model
+    cfg.anchor_size = (1.5, 1.65, 4.0)
+    model = TLNet(cfg)
+    inp = make_input(KittiDataset(scene, "train")[0], cfg)
+    prob = objectness_targets(inp.gt_boxes, inp.gt_box2d, inp.P2, inp.image_size, model.input_size,
+                              cfg.objectness_rule, cfg.objectness_radius, cfg.objectness_box_fraction, CELL)
+    kept = model.select_anchors(prob, inp)
+    assert len(kept) <= cfg.max_anchors
+    best = iou_bev_axis_aligned(to_axis_aligned(kept), to_axis_aligned(inp.gt_boxes)).max(axis=0)
+    assert np.all(best >= 0.5), best
+    # and the cap does not thin out the positives: most positives of the pool survive
+    pool = frame_anchors(model.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth)
+    positives = lambda a: (iou_bev_axis_aligned(to_axis_aligned(a), to_axis_aligned(inp.gt_boxes)) >= 0.5).sum(axis=0)
+    assert np.all(positives(kept) >= 0.8 * positives(pool)), (positives(kept), positives(pool))
