@@ -7,6 +7,7 @@ A configuration is a :class:`Config` of nested frozen-free dataclasses
   20k/40k/60k/20k iterations, Adam 1e-4 then SGD, L2 5e-3) — a GPU job;
 * ``cpu``: reduced widths, resolution and iterations so that the whole staged schedule
   runs in under 30 minutes on a 2-core CPU;
+* ``demo``: the ``cpu`` model with a short schedule, for ``tlnet demo``;
 * ``tiny``: a few-second configuration for tests.
 
 Overrides are ``section.key=value`` strings (``--set train.lr=3e-4``); unknown keys raise
@@ -129,10 +130,11 @@ def _cpu() -> Config:
     m.refine_batch = 256
     m.rpn_batch = 256
     m.max_anchors = 12000
-    # keep the paper's geometry in original-image terms at 1/3 of its resolution: the
-    # 1.8-cell radius (57.6 px at 384x1248) becomes 0.6 cells of the 4x13 grid, and a
-    # 0.5 m anchor stride keeps the anchors that pass the objectness filter under the cap
-    m.objectness_radius = 0.6
+    # keep the paper's geometry roughly in original-image terms at 1/3 of its resolution:
+    # the 1.8-cell radius (57.6 px at 384x1248) would be 0.6 cells of the 4x13 grid; 0.8 is
+    # the smallest radius that always reaches the cell holding the centre (0.71 cells away
+    # at most). A 0.5 m anchor stride keeps the anchors that pass the filter under the cap.
+    m.objectness_radius = 0.8
     m.anchor_stride = 0.5
     m.dropout = 0.2  # short schedules learn faster with less dropout
     t = c.train
@@ -166,7 +168,15 @@ def _tiny() -> Config:
     return c
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+def _demo() -> Config:
+    c = _cpu()
+    c.preset = "demo"
+    c.train.stage_iters = (100, 150, 400, 50)  # mono and stereo both train within the demo's budget
+    c.train.checkpoint_every = 200
+    return c
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "demo": _demo, "tiny": _tiny}
 
 
 def make_config(preset: str = "cpu", overrides=(), mode: str | None = None) -> Config:

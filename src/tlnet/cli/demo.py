@@ -1,0 +1,28 @@
+"""``tlnet demo``: the newcomer's path, from nothing to a mono-vs-stereo report."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="generate synthetic scenes, train mono and stereo, evaluate, write a report",
+                       description="Runs the whole pipeline on synthetic stereo scenes (no KITTI, no GPU needed) "
+                                   "and writes OUT/report.md with the paper's tables, curves and pictures. "
+                                   "Finished steps are reused; --force starts over.")
+    p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    p.add_argument("--frames", type=int, default=240, help="synthetic frames, half train / half val (default: 240)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="delete OUT and start over")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override the demo preset, e.g. --set train.stage_iters=50,50,100,20")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..demo import paper_tables, run_demo
+
+    res = run_demo(args.out, args.frames, args.seed, args.force, not args.no_progress, args.overrides)
+    print("\nCar, synthetic val split, AP|R11 (easy / moderate / hard)\n")
+    print(paper_tables(res["results"]))
+    print(f"\nreport: {res['report']} ({res['seconds']:.0f} s)")
+    return 0

@@ -1,0 +1,119 @@
+"""``tlnet demo``: synthetic scenes -> mono and stereo training -> inference -> evaluation -> report.
+
+Everything lands in one folder (default ``runs/demo``)::
+
+    data/                 the synthetic dataset (KITTI layout)
+    mono/, stereo/        training runs (final.pt), val results, eval.json
+    report.md             paper-style tables, curves and pictures
+    curves/, pictures/    recall-precision PNGs/CSVs, boxes on images + bird's-eye view
+
+Each step is skipped when its output already exists (``--force`` redoes everything), so an
+interrupted demo continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+from .errors import TLNetError
+
+MODES = ("mono", "stereo")
+TABLES = (("3d", ("0.3", "0.5", "0.7"), "AP_3D", "IoU"), ("bev", ("0.3", "0.5", "0.7"), "AP_BEV", "IoU"),
+          ("loc", ("2.0", "1.0", "0.5"), "AP_LOC", "m"))
+
+
+def paper_tables(results: dict, key: str = "R11") -> str:
+    """Markdown tables in the layout of the paper's Tables 1-3 (Car; rows = methods)."""
+    out = []
+    for metric, thresholds, name, unit in TABLES:
+        head = "| method | " + " | ".join(f"{name} {unit}={t} (E / M / H)" for t in thresholds) + " |"
+        lines = [head, "|---|" + "---|" * len(thresholds)]
+        for method, res in results.items():
+            cells = []
+            for t in thresholds:
+                v = res["Car"][metric][t][key]
+                cells.append(f"{v['easy']:.2f} / {v['moderate']:.2f} / {v['hard']:.2f}")
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        out.append("\n".join(lines))
+    return "\n\n".join(out)
+
+
+def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,
+             overrides=()) -> dict:
+    """Run the whole demo; returns {"results": {mode: eval dict}, "seconds": ..., "report": path}."""
+    from .config import make_config
+    from .data.synth import generate_dataset
+    from .evaluation import evaluate_folders, write_json
+    from .evaluation.plots import write_curve_plots
+    from .inference import load_model, predict_frame, run_inference
+    from .data.dataset import KittiDataset
+    from .training import train
+    from .viz import save_detection_figure
+
+    t0 = time.time()
+    out = Path(out)
+    if force and out.exists():
+        if not (out / "report.md").exists() and not (out / "data").exists():
+            raise TLNetError("refusing to delete a folder that does not look like a demo folder", out)
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = out / "data"
+    if not (data / "ImageSets" / "val.txt").exists():
+        generate_dataset(data, frames, seed=seed, force=data.exists(), progress=progress)
+    results, timing = {}, {}
+    for mode in MODES:
+        run_dir = out / mode
+        ckpt = run_dir / "final.pt"
+        if not ckpt.exists():
+            t = time.time()
+            cfg = make_config("demo", list(overrides), mode=mode)
+            train(cfg, data, "train", run_dir, resume=(run_dir / "last.pt").exists(), progress=progress)
+            timing[f"train_{mode}_s"] = round(time.time() - t, 1)
+        ev = run_dir / "eval.json"
+        if not ev.exists():
+            t = time.time()
+            run_inference(ckpt, data, "val", run_dir / "results", progress=progress)
+            timing[f"infer_{mode}_s"] = round(time.time() - t, 1)
+            res, curves = evaluate_folders(data / "training" / "label_2", run_dir / "results",
+                                           split=data / "ImageSets" / "val.txt", return_curves=True)
+            write_json(ev, res)
+            write_curve_plots(curves, out / "curves" / mode)
+        import json
+
+        results[mode] = json.loads(ev.read_text())
+    # qualitative pictures: the first few val frames with cars, both models
+    pictures = []
+    ds = KittiDataset(data, "val", stereo=True)
+    models = {mode: load_model(out / mode / "final.pt", "cpu")[0] for mode in MODES}
+    shown = 0
+    for i in range(len(ds)):
+        frame = ds[i]
+        gt = frame.labels.of_type("Car").boxes
+        if len(gt) < 2:
+            continue
+        for mode, model in models.items():
+            pred = predict_frame(model, frame)
+            path = out / "pictures" / f"{frame.frame_id}_{mode}.png"
+            save_detection_figure(path, frame.left, frame.P2, frame.right, frame.P3, gt, pred.boxes, pred.score,
+                                  title=f"{frame.frame_id} {mode} (green: ground truth, orange: prediction)")
+            pictures.append(path)
+        shown += 1
+        if shown == 3:
+            break
+    report = out / "report.md"
+    lines = ["# tlnet demo report", "",
+             f"Synthetic scenes: {frames} frames (seed {seed}), half for training and half for evaluation; "
+             "`demo` preset (416x128 input, short staged schedule); evaluation on the val half, Car, "
+             "KITTI protocol, AP|R11 (the paper's metric). AP_LOC is the paper's centre-distance metric "
+             "(not an official KITTI number).", "", paper_tables(results), "",
+             "AP|R40 of the same runs:", "", paper_tables(results, "R40"), "",
+             "## Recall-precision curves", ""]
+    for mode in MODES:
+        for png in sorted((out / "curves" / mode).glob("*.png")):
+            lines.append(f"![{mode} {png.stem}]({png.relative_to(out)})")
+    lines += ["", "## Pictures", ""] + [f"![{p.stem}]({p.relative_to(out)})" for p in pictures]
+    lines += ["", f"Wall time of this invocation: {time.time() - t0:.0f} s; steps: {timing or 'all reused'}", ""]
+    report.write_text("\n".join(lines))
+    return {"results": results, "seconds": time.time() - t0, "report": report, "timing": timing}
