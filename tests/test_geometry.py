@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 
 from tlnet.geometry import (
-    alpha_from_ry, bev_corners, box3d_corners, boxes_from_corners, disparity, gravity_center, iou_2d,
+    alpha_from_ry, box3d_corners, boxes_from_corners, disparity, gravity_center, iou_2d,
     iou_3d, iou_bev, plane_y, project_box3d_to_2d, project_points, ry_from_alpha, stereo_baseline, wrap_angle,
 )
 from tlnet.geometry.plane import height_above_plane, normalize_plane
 
-from conftest import P2_KITTI, P3_KITTI
 
 
 def box(x=0.0, y=0.0, z=10.0, h=1.0, w=1.0, l=1.0, ry=0.0):

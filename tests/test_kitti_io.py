@@ -1,6 +1,5 @@
 """KITTI file I/O: round trips, the dataset object, and one clear error per bad input."""
 
-import math
 
 import numpy as np
 import pytest

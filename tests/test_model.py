@@ -10,7 +10,7 @@ from PIL import Image
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import Objects, format_calib, format_plane, read_labels, write_labels
-from tlnet.geometry import alpha_from_ry, iou_bev, project_box3d_to_2d, project_points
+from tlnet.geometry import alpha_from_ry, project_box3d_to_2d, project_points
 from tlnet.model.anchors import (
     anchor_grid, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
     objectness_targets, to_axis_aligned,
@@ -85,7 +85,6 @@ def test_objectness_targets_paper_and_official_rules():
     centre = project_points(box[:, :3] - [0, 0.75, 0], P2_KITTI)[0]
     t = objectness_targets(box, np.zeros((1, 4)), P2_KITTI, (W, H), (W, H // 32 * 32 + 32), "paper", 1.8, cell=32)
     rows, cols = np.nonzero(t)
-    cu, cv = (cols + 0.5) * 32, (rows + 0.5) * 32 * (H // 32 * 32 + 32) / H
     # every foreground cell centre is within 1.8 cells of the projected centre, and only those
     gy, gx = np.mgrid[0:t.shape[0], 0:t.shape[1]]
     sy = (H // 32 * 32 + 32) / H

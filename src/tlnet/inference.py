@@ -29,9 +29,16 @@ def load_model(checkpoint, device: str = "auto"):
     state = load_checkpoint_file(checkpoint)
     cfg = config_from_dict(state["config"])
     model = TLNet(cfg.model)
-    model.load_state_dict(state["model"])
+    model.load_state_dict(_compatible_state(model, state["model"]))
     model.to(resolve_device(device)).eval()
     return model, cfg
+
+
+def _compatible_state(model, state: dict) -> dict:
+    """Drop BatchNorm running statistics saved by versions that tracked them (now unused)."""
+    own = model.state_dict()
+    stale = ("running_mean", "running_var", "num_batches_tracked")
+    return {k: v for k, v in state.items() if k in own or not k.endswith(stale)}
 
 
 def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls: str) -> Objects:

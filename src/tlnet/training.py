@@ -16,7 +16,6 @@ Determinism: frame order comes from (seed, epoch), mini-batch sampling from
 from __future__ import annotations
 
 import csv
-import json
 import os
 import time
 from pathlib import Path
@@ -246,12 +245,6 @@ def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: i
         row[f"{metric}@{thr}_moderate_R11"] = round(res[cls][metric][thr]["R11"]["moderate"], 2)
     _log_row(out / "val.csv", row)
     return row
-
-
-def save_json(path, data) -> None:
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
 
 
 __all__ = ["train", "stage_of", "save_checkpoint", "load_checkpoint_file", "class_mean_size"]

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TLNetError
-from ..geometry.plane import DEFAULT_PLANE, normalize_plane
+from ..geometry.plane import normalize_plane
 
 # Types of the KITTI object benchmark; other strings are accepted but warned about nowhere.
 KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")

@@ -20,7 +20,11 @@ from torch import nn
 def _conv(cin, cout, bn):
     layers = [nn.Conv2d(cin, cout, 3, padding=1, bias=not bn)]
     if bn:
-        layers.append(nn.BatchNorm2d(cout))
+        # Batch statistics in training *and* inference: with batch size 1 (the paper's) the
+        # running averages drift from the per-image statistics the heads were trained on,
+        # which measurably broke inference (docs/results.md). For stereo the batch is the
+        # left/right pair in both cases, so training and inference see the same statistics.
+        layers.append(nn.BatchNorm2d(cout, track_running_stats=False))
     layers.append(nn.ReLU(inplace=True))
     return layers
 

@@ -164,7 +164,6 @@ def _render_background(scene: Scene, C, d, height, width):
         t = np.where(nd < -1e-6, np.float32(-cam_h) / nd, np.float32(np.inf)).astype(np.float32)
     which = np.zeros(n_pix, dtype=np.int8)
     which[~np.isfinite(t)] = -1
-    wall_hits = []
     for k, wall in enumerate(bg.walls, start=1):
         xw = float(wall["x"])
         side = dx < 0 if xw < cx_ else dx > 0
