@@ -17,6 +17,8 @@ def register(sub) -> None:
     p.add_argument("--plane", help="ground-plane file; default: flat road 1.65 m below the camera")
     p.add_argument("--checkpoint", help=f"model (default: the demo's, {DEMO_CHECKPOINTS[0]})")
     p.add_argument("--out", default="runs/detect", help="output folder (default: runs/detect)")
+    p.add_argument("--min-score", type=float, default=0.3,
+                   help="draw detections scoring at least this (all are written to the .txt; default 0.3)")
     p.add_argument("--device", default="auto")
     p.set_defaults(func=run)
 
@@ -55,7 +57,9 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     name = Path(args.left).stem
     write_labels(out / f"{name}.txt", objects)
-    save_detection_figure(out / f"{name}.png", left, calib.P2, right, P3, pred=objects.boxes, scores=objects.score,
+    shown = objects.score >= args.min_score
+    save_detection_figure(out / f"{name}.png", left, calib.P2, right, P3, pred=objects.boxes[shown],
+                          scores=objects.score[shown],
                           title=f"{name} ({cfg.model.mode} model {ckpt})")
     print(f"{cfg.model.mode} model {ckpt}: {len(objects)} detections -> {out / (name + '.txt')}, {out / (name + '.png')}")
     for box, s in zip(objects.boxes, objects.score):

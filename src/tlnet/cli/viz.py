@@ -11,6 +11,7 @@ def register(sub) -> None:
     b.add_argument("--frame", required=True, help="frame id, e.g. 000042")
     b.add_argument("--results", help="folder of KITTI result files (tlnet infer output); or use --checkpoint")
     b.add_argument("--checkpoint", help="run this checkpoint on the frame instead of reading --results")
+    b.add_argument("--min-score", type=float, default=0.3, help="draw predictions scoring at least this (default 0.3)")
     b.add_argument("--out", required=True, help="output PNG")
     b.set_defaults(func=run_boxes)
     c = vs.add_parser("coherence", help="left/right RoI activations of a few channels with their scores s_i")
@@ -60,6 +61,9 @@ def run_boxes(args) -> int:
     elif args.results:
         objects = read_labels(Path(args.results) / f"{args.frame}.txt", require_score=True)
         pred, scores = objects.boxes, objects.score
+    if pred is not None:
+        keep = scores >= args.min_score
+        pred, scores = pred[keep], scores[keep]
     gt = frame.labels.of_type("Car", "Van", "Pedestrian", "Cyclist").boxes
     path = save_detection_figure(args.out, frame.left, frame.P2, frame.right, frame.P3, gt, pred, scores,
                                  title=f"frame {args.frame}")

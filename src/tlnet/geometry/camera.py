@@ -86,23 +86,31 @@ def project_box3d_to_2d(boxes, P, image_size=None):
     n = corners.shape[0]
     if n == 0:
         return np.zeros((0, 4)), np.zeros(0)
-    p0 = corners[:, BOX_EDGES[:, 0]]  # (N, 12, 3)
-    p1 = corners[:, BOX_EDGES[:, 1]]
-    z0, z1 = p0[..., 2], p1[..., 2]
-    crosses = (z0 - NEAR_Z) * (z1 - NEAR_Z) < 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(crosses, (NEAR_Z - z0) / (z1 - z0), 0.0)
-    cut = p0 + t[..., None] * (p1 - p0)
-    cand = np.concatenate([corners, cut], axis=1)  # (N, 20, 3)
-    valid = np.concatenate([corners[..., 2] >= NEAR_Z, crosses], axis=1)
-    uv = project_points(cand, P)
-    big = np.where(valid[..., None], uv, np.nan)
-    any_valid = valid.any(axis=1)
     box = np.full((n, 4), np.nan)
-    if any_valid.any():
-        sel = big[any_valid]
-        box[any_valid, 0:2] = np.nanmin(sel, axis=1)
-        box[any_valid, 2:4] = np.nanmax(sel, axis=1)
+    in_front = (corners[..., 2] >= NEAR_Z).all(axis=1)
+    any_valid = in_front.copy()
+    if in_front.any():  # the common case: the 8 corners bound the projection
+        uv = project_points(corners[in_front], P)
+        box[in_front, 0:2] = uv.min(axis=1)
+        box[in_front, 2:4] = uv.max(axis=1)
+    cut_boxes = ~in_front
+    if cut_boxes.any():  # boxes crossing the near plane: add the points where edges cross it
+        c = corners[cut_boxes]
+        p0, p1 = c[:, BOX_EDGES[:, 0]], c[:, BOX_EDGES[:, 1]]  # (M, 12, 3)
+        z0, z1 = p0[..., 2], p1[..., 2]
+        crosses = (z0 - NEAR_Z) * (z1 - NEAR_Z) < 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(crosses, (NEAR_Z - z0) / (z1 - z0), 0.0)
+        cand = np.concatenate([c, p0 + t[..., None] * (p1 - p0)], axis=1)  # (M, 20, 3)
+        valid = np.concatenate([c[..., 2] >= NEAR_Z, crosses], axis=1)
+        uv = project_points(cand, P)
+        lo = np.where(valid[..., None], uv, np.inf).min(axis=1)
+        hi = np.where(valid[..., None], uv, -np.inf).max(axis=1)
+        ok = valid.any(axis=1)
+        idx = np.flatnonzero(cut_boxes)
+        box[idx[ok], 0:2] = lo[ok]
+        box[idx[ok], 2:4] = hi[ok]
+        any_valid[idx[ok]] = True
     trunc = np.zeros(n)
     if image_size is None:
         return box, trunc
