@@ -43,6 +43,7 @@ def coherence_scores(left: torch.Tensor, right: torch.Tensor, variant: str = "co
         raise ValueError(f"unknown coherence variant {variant!r}")
     dot = (a * b).sum(dim=2)
     norm = a.norm(dim=2) * b.norm(dim=2)
+    # a channel that is zero in either view has no direction: score 0 by definition
     s = torch.where(norm > eps, dot / norm.clamp_min(eps), torch.zeros_like(dot))
     return s.clamp_min(0.0) if variant == "official" else s
 
@@ -51,7 +52,7 @@ def fuse(left: torch.Tensor, right: torch.Tensor, method: str = "reweight", vari
     """Fuse RoI pairs (K, C, H, W): "reweight" (TLNet), "add", or "concat" (-> 2C channels)."""
     if method == "reweight":
         s = coherence_scores(left, right, variant)[:, :, None, None]
-        return s * left + s * right
+        return s * (left + right)  # = s F_l + s F_r with one multiplication
     if method == "add":
         return left + right
     if method == "concat":
