@@ -21,33 +21,19 @@ import sys
 import time
 from pathlib import Path
 
+from tlnet.demo import paper_tables
+
 ROWS = {
     "mono": ["--mode", "mono"],
     "stereo": ["--mode", "stereo"],
     "add": ["--mode", "stereo", "--set", "model.fusion_rpn=add", "--set", "model.fusion_refine=add"],
     "concat": ["--mode", "stereo", "--set", "model.fusion_rpn=concat", "--set", "model.fusion_refine=concat"],
 }
-TABLES = (("3d", ("0.3", "0.5", "0.7"), "AP_3D (IoU)"), ("bev", ("0.3", "0.5", "0.7"), "AP_BEV (IoU)"),
-          ("loc", ("2.0", "1.0", "0.5"), "AP_LOC (m)"))
-
-
 def run(cmd: list) -> float:
     print("+ " + " ".join(cmd), flush=True)
     t = time.time()
     subprocess.run(cmd, check=True)
     return time.time() - t
-
-
-def table(results: dict, metric: str, thresholds, title: str, key: str = "R11") -> str:
-    head = "| row | " + " | ".join(f"{title.split()[0]}@{t} E / M / H" for t in thresholds) + " |"
-    lines = [head, "|---|" + "---|" * len(thresholds)]
-    for name, res in results.items():
-        cells = []
-        for t in thresholds:
-            v = res["Car"][metric][t][key]
-            cells.append(f"{v['easy']:.2f} / {v['moderate']:.2f} / {v['hard']:.2f}")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def main() -> None:
@@ -79,8 +65,7 @@ def main() -> None:
             timing[name] = {"train_s": round(t_train), "infer_s": round(t_infer)}
         results[name] = json.loads(ev.read_text())
     print(f"\nCar, {args.val_split} split, R11 (easy / moderate / hard)\n")
-    for metric, thresholds, title in TABLES:
-        print(table(results, metric, thresholds, title) + "\n")
+    print(paper_tables(results) + "\n")
     if timing:
         print("wall time (s): " + json.dumps(timing))
 
