@@ -20,6 +20,7 @@ from pathlib import Path
 from .errors import TLNetError
 
 MODES = ("mono", "stereo")
+PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 TABLES = (("3d", ("0.3", "0.5", "0.7"), "AP_3D", "IoU"), ("bev", ("0.3", "0.5", "0.7"), "AP_BEV", "IoU"),
           ("loc", ("2.0", "1.0", "0.5"), "AP_LOC", "m"))
 
@@ -95,8 +96,10 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
             continue
         for mode, model in models.items():
             pred = predict_frame(model, frame)
+            confident = pred.score >= PICTURE_MIN_SCORE
             path = out / "pictures" / f"{frame.frame_id}_{mode}.png"
-            save_detection_figure(path, frame.left, frame.P2, frame.right, frame.P3, gt, pred.boxes, pred.score,
+            save_detection_figure(path, frame.left, frame.P2, frame.right, frame.P3, gt, pred.boxes[confident],
+                                  pred.score[confident],
                                   title=f"{frame.frame_id} {mode} (green: ground truth, orange: prediction)")
             pictures.append(path)
         shown += 1
