@@ -24,20 +24,16 @@ def register(sub) -> None:
 
 
 def _frame(data, frame_id, stereo):
+    from pathlib import Path
+
     from ..data.dataset import KittiDataset
     from ..errors import TLNetError
-
-    import tempfile
-    from pathlib import Path
 
     root = Path(data)
     if not (root / "training" / "image_2" / f"{frame_id}.png").is_file():
         raise TLNetError(f"no frame {frame_id} (training/image_2/{frame_id}.png missing)", root)
-    with tempfile.TemporaryDirectory() as tmp:
-        split = Path(tmp) / "one.txt"
-        split.write_text(frame_id + "\n")
-        has_labels = (root / "training" / "label_2" / f"{frame_id}.txt").is_file()
-        return KittiDataset(root, str(split), stereo=stereo, with_labels=has_labels)[0]
+    has_labels = (root / "training" / "label_2" / f"{frame_id}.txt").is_file()
+    return KittiDataset(root, [frame_id], stereo=stereo, with_labels=has_labels)[0]
 
 
 def run_boxes(args) -> int:

@@ -61,7 +61,8 @@ class KittiDataset:
 
     Args:
         root: dataset root (holding ``training/`` and ``ImageSets/``).
-        split: split name ("train", "val", ...) or a path to a split file.
+        split: split name ("train", "val", ...), a path to a split file, or a list of
+            frame ids.
         stereo: also load ``image_3`` and require P3.
         subset: "training" (labelled) or "testing".
         with_labels: read ``label_2`` (False for unlabelled data).
@@ -71,7 +72,7 @@ class KittiDataset:
     image in stereo mode), so a broken split fails at once with the missing file.
     """
 
-    def __init__(self, root, split: str = "train", stereo: bool = False, subset: str = "training",
+    def __init__(self, root, split="train", stereo: bool = False, subset: str = "training",
                  with_labels: bool = True):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -79,8 +80,11 @@ class KittiDataset:
         self.base = self.root / subset
         if not self.base.is_dir():
             raise TLNetError(f"no '{subset}' folder in dataset", self.root)
-        self.split_file = find_split_file(self.root, split)
-        self.ids = read_split(self.split_file)
+        if isinstance(split, (list, tuple)):
+            self.split_file, self.ids = self.root, [str(i) for i in split]
+        else:
+            self.split_file = find_split_file(self.root, split)
+            self.ids = read_split(self.split_file)
         self.stereo = stereo
         self.with_labels = with_labels
         self.planes_dir = self.base / "planes"
