@@ -58,7 +58,7 @@ def main() -> None:
             t_train = run(tlnet + ["train", "--data", args.data, "--split", args.split, "--preset", args.preset,
                                    "--out", str(run_dir), "--no-progress"] + ROWS[name] + extra + resume)
             t_infer = run(tlnet + ["infer", "--checkpoint", str(ckpt), "--data", args.data, "--split", args.val_split,
-                                   "--out", str(run_dir / "results"), "--no-progress"])
+                                   "--out", str(run_dir / "results"), "--no-progress", "--force"])
             run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),
                          "--result-dir", str(run_dir / "results"),
                          "--split", str(Path(args.data) / "ImageSets" / f"{args.val_split}.txt"), "--json", str(ev)])

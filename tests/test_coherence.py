@@ -77,3 +77,20 @@ def test_right_roi_is_left_roi_shifted_by_disparity():
     near = 20.0 - 0.8
     np.testing.assert_allclose(left[0, [0, 2]] - right[0, [0, 2]], F * b / near, rtol=1e-3)
     np.testing.assert_allclose(left[0, [1, 3]], right[0, [1, 3]], atol=0.6)  # rectified: same rows (up to P[1,3] offsets)
+
+
+def test_pooled_fusion_measures_coherence_on_the_fine_grid():
+    """A one-pixel shift between the views is invisible after 2x2 pooling but not on the
+    fine grid: with pool=2 the score is measured before pooling."""
+    fine_l = torch.zeros(1, 1, 4, 4)
+    fine_l[0, 0, ::2, ::2] = 1.0
+    fine_r = torch.zeros(1, 1, 4, 4)
+    fine_r[0, 0, 1::2, 1::2] = 1.0  # same 2x2 averages, disjoint pixels
+    pooled_l = torch.nn.functional.avg_pool2d(fine_l, 2)
+    pooled_r = torch.nn.functional.avg_pool2d(fine_r, 2)
+    assert coherence_scores(pooled_l, pooled_r)[0, 0] == 1.0
+    assert coherence_scores(fine_l, fine_r)[0, 0] == 0.0
+    assert fuse(fine_l, fine_r, "reweight", pool=2).abs().sum() == 0  # s = 0 silences the channel
+    torch.testing.assert_close(fuse(fine_l, fine_l, "reweight", pool=2), 2 * pooled_l)  # s = 1
+    torch.testing.assert_close(fuse(fine_l, fine_r, "add", pool=2), pooled_l + pooled_r)
+    assert fuse(fine_l, fine_r, "concat", pool=2).shape == (1, 2, 2, 2)

@@ -29,3 +29,18 @@ def test_bad_values_rejected():
         make_config("cpu", ["model.fusion_rpn=mean"])
     with pytest.raises(TLNetError, match="multiples of 32"):
         make_config("cpu", ["model.image_height=100"])
+
+
+def test_checkpoints_without_newer_keys_keep_the_behaviour_they_were_trained_with():
+    from tlnet.config import config_from_dict
+
+    cfg = config_from_dict({"model": {"mode": "stereo"}, "train": {}})
+    assert cfg.model.coherence_pool == (1, 1) and cfg.train.flip == 0.0
+    assert config_from_dict(make_config("cpu").to_dict()).model.coherence_pool == (1, 4)
+
+
+def test_bad_flip_probability_and_coherence_pool_are_rejected():
+    with pytest.raises(TLNetError, match="train.flip"):
+        make_config("cpu", ["train.flip=1.5"])
+    with pytest.raises(TLNetError, match="coherence_pool"):
+        make_config("cpu", ["model.coherence_pool=0,4"])

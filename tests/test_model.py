@@ -189,6 +189,22 @@ def test_checkpoint_resume_gives_the_same_next_step(scene, tmp_path):
         torch.testing.assert_close(a["model"][k], b["model"][k], msg=k)
 
 
+def test_resume_applies_train_overrides_and_refuses_model_ones(scene, tmp_path):
+    from tlnet.errors import TLNetError
+
+    cfg = make_config("tiny", ["train.stage_iters=1,1,1,1"], mode="mono")
+    train(cfg, scene, "train", tmp_path, progress=False)
+    assert load_checkpoint_file(tmp_path / "final.pt")["iteration"] == 4
+    with pytest.raises(TLNetError, match="cannot change model.dropout"):
+        train(make_config("tiny", mode="mono"), scene, "train", tmp_path, resume=True, progress=False,
+              resume_overrides=["model.dropout=0.1"])
+    res = train(make_config("tiny", mode="mono"), scene, "train", tmp_path, resume=True, progress=False,
+                resume_overrides=["train.stage_iters=1,1,3,1"])
+    assert res["iterations"] == 2
+    state = load_checkpoint_file(tmp_path / "final.pt")
+    assert state["iteration"] == 6 and tuple(state["config"]["train"]["stage_iters"]) == (1, 1, 3, 1)
+
+
 def test_refuses_to_overwrite_a_run(scene, tmp_path):
     from tlnet.errors import TLNetError
 
@@ -214,6 +230,15 @@ def test_inference_writes_kitti_files_the_evaluator_reads(scene, tmp_path):
     code = main(["eval", "--label-dir", str(scene / "training" / "label_2"), "--result-dir", str(tmp_path / "res"),
                  "--json", str(tmp_path / "ap.json")])
     assert code == 0 and (tmp_path / "ap.json").exists()
+    # a second run into the same folder refuses to replace the results, unless --force
+    before = {f.name: f.read_text() for f in files}
+    (tmp_path / "res" / "000000.txt").write_text("")
+    again = ["infer", "--checkpoint", str(tmp_path / "run" / "final.pt"), "--data", str(scene), "--split", "train",
+             "--out", str(tmp_path / "res"), "--no-progress"]
+    assert main(again) == 2
+    assert (tmp_path / "res" / "000000.txt").read_text() == ""
+    assert main(again + ["--force"]) == 0
+    assert (tmp_path / "res" / "000000.txt").read_text() == before["000000.txt"]
 
 
 def test_perfect_objectness_keeps_an_anchor_for_every_car(scene):

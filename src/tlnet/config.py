@@ -77,6 +77,10 @@ class ModelConfig:
     fusion_rpn: str = "reweight"  # "reweight" | "add" | "concat"
     fusion_refine: str = "reweight"
     coherence: str = "cosine"  # "cosine" (paper) | "official" (mean-centred, clamped at 0)
+    # (RPN, refinement): s_i is measured on RoI crops this many times finer than the head's
+    # 5x5 / 7x7 input, which are then average-pooled (the paper does not say; the official
+    # code measures on 16x16 and 32x32 crops). 1: on the head's input itself.
+    coherence_pool: tuple = (3, 4)
 
 
 @dataclass
@@ -92,6 +96,7 @@ class TrainConfig:
     log_every: int = 20
     val_every: int = 0  # 0: only at the end
     val_frames: int = 200
+    flip: float = 0.0  # probability of the horizontal-flip augmentation per iteration (paper and official: none)
     skip_empty: bool = True  # skip frames without ground-truth objects of the classes (official)
     device: str = "auto"  # "auto": CUDA when present
     threads: int = 0  # torch CPU threads, 0: default
@@ -137,13 +142,19 @@ def _cpu() -> Config:
     m.objectness_radius = 0.8
     m.anchor_stride = 0.5
     m.dropout = 0.2  # short schedules learn faster with less dropout
+    # fine coherence crops for the ~256 refinement RoIs only: the RPN's ~10,000 anchor pairs
+    # at 15x15 would cost more than the backbone on this CPU
+    m.coherence_pool = (1, 4)
     t = c.train
-    t.stage_iters = (300, 600, 1400, 300)  # ~30 min for stereo on 2 cores (docs/results.md)
+    t.stage_iters = (500, 1000, 3400, 500)  # stereo alone on 2 cores: under 30 min (docs/results.md)
     t.lr = 1e-3
     t.sgd_lr = 1e-3
     t.weight_decay = 1e-5
     t.checkpoint_every = 500
     t.val_frames = 100
+    # 1,000 synthetic frames seen a few times each: mirrored frames halve the overfitting
+    # (the official code meant to flip too; docs/results.md)
+    t.flip = 0.5
     return c
 
 
@@ -171,7 +182,7 @@ def _tiny() -> Config:
 def _demo() -> Config:
     c = _cpu()
     c.preset = "demo"
-    c.train.stage_iters = (100, 150, 400, 50)  # mono and stereo both train within the demo's budget
+    c.train.stage_iters = (100, 200, 600, 100)  # mono and stereo both train within the demo's 10 minutes
     c.train.checkpoint_every = 200
     return c
 
@@ -242,6 +253,10 @@ def validate(cfg: Config) -> None:
     for key, (val, allowed) in choices.items():
         if val not in allowed:
             raise TLNetError(f"{key} must be one of {', '.join(allowed)}, got '{val}'")
+    if len(m.coherence_pool) != 2 or min(m.coherence_pool) < 1:
+        raise TLNetError(f"model.coherence_pool needs 2 entries >= 1 (RPN, refinement), got {m.coherence_pool}")
+    if not 0.0 <= cfg.train.flip <= 1.0:
+        raise TLNetError(f"train.flip is a probability in [0, 1], got {cfg.train.flip}")
     if len(m.widths) != 5 or len(m.convs_per_block) != 5:
         raise TLNetError("model.widths and model.convs_per_block need 5 entries (conv1..conv5)")
     if m.image_height % 32 or m.image_width % 32:
@@ -250,14 +265,20 @@ def validate(cfg: Config) -> None:
         raise TLNetError("train.stage_iters needs 4 entries (objectness, rpn, refinement, sgd)")
 
 
+# Settings added after checkpoints were first written: a checkpoint that lacks one was
+# trained with this value (not with today's default).
+LEGACY_VALUES = {"model": {"coherence_pool": (1, 1)}, "train": {"flip": 0.0}}
+
+
 def config_from_dict(d: dict) -> Config:
     """Rebuild a Config saved with :meth:`Config.to_dict` (e.g. from a checkpoint)."""
-    def build(cls, values):
-        kwargs = {}
+    def build(cls, values, section):
+        kwargs = dict(LEGACY_VALUES.get(section, {}))
         for f in dataclasses.fields(cls):
             if f.name in values:
                 v = values[f.name]
                 kwargs[f.name] = tuple(v) if isinstance(v, list) else v
         return cls(**kwargs)
-    return Config(model=build(ModelConfig, d.get("model", {})), train=build(TrainConfig, d.get("train", {})),
+    return Config(model=build(ModelConfig, d.get("model", {}), "model"),
+                  train=build(TrainConfig, d.get("train", {}), "train"),
                   preset=d.get("preset", "custom"))

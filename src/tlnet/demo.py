@@ -75,7 +75,7 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
         ev = run_dir / "eval.json"
         if not ev.exists():
             t = time.time()
-            run_inference(ckpt, data, "val", run_dir / "results", progress=progress)
+            run_inference(ckpt, data, "val", run_dir / "results", progress=progress, overwrite=True)
             timing[f"infer_{mode}_s"] = round(time.time() - t, 1)
             res, curves = evaluate_folders(data / "training" / "label_2", run_dir / "results",
                                            split=data / "ImageSets" / "val.txt", return_curves=True)

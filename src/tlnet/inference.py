@@ -74,11 +74,21 @@ def predict_dataset(model, ds: KittiDataset, progress: bool = True):
         model.train(was_training)
 
 
-def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "auto", progress: bool = True) -> dict:
-    """Write one KITTI result file per frame of the split (empty when nothing is detected)."""
+def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "auto", progress: bool = True,
+                  overwrite: bool = False) -> dict:
+    """Write one KITTI result file per frame of the split (empty when nothing is detected).
+
+    Result files already in ``out_dir`` for frames of the split are never replaced
+    unless ``overwrite`` is set: the call fails first, naming one of them.
+    """
     model, cfg = load_model(checkpoint, device)
     ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo", with_labels=False)
     out = Path(out_dir)
+    if not overwrite and out.is_dir():
+        taken = [fid for fid in ds.ids if (out / f"{fid}.txt").exists()]
+        if taken:
+            raise TLNetError(f"already holds results for {len(taken)} frames of the split (e.g. {taken[0]}.txt); "
+                             "pass --force to replace them or choose another --out", out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     n_det = 0

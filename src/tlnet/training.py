@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import Config, config_from_dict
+from .config import Config, apply_override, config_from_dict, validate
 from .data.dataset import KittiDataset
 from .errors import TLNetError
 from .model.detector import TLNet, make_input
@@ -122,10 +122,13 @@ def _log_row(path: Path, row: dict) -> None:
 
 
 def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val_split: str | None = None,
-          progress: bool = True, max_iterations: int | None = None) -> dict:
+          progress: bool = True, max_iterations: int | None = None, resume_overrides=()) -> dict:
     """Train a detector; returns a summary dict (iterations, seconds, last losses, val AP).
 
     ``max_iterations`` stops early (tests, benchmarks); the schedule itself is unchanged.
+    On ``resume`` the configuration saved in the checkpoint is used; ``resume_overrides``
+    (``train.key=value`` strings, e.g. a longer ``train.stage_iters``) are applied to it,
+    while ``model.*`` overrides are refused because the saved weights fix the model.
     """
     from tqdm import tqdm
 
@@ -149,7 +152,15 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         saved = config_from_dict(state["config"])
         if saved.model.mode != cfg.model.mode:
             raise TLNetError(f"checkpoint is {saved.model.mode}, not {cfg.model.mode}", last)
+        for item in resume_overrides:
+            if not item.strip().startswith("train."):
+                raise TLNetError(f"cannot change {item.split('=')[0].strip()} when resuming (the checkpoint fixes the "
+                                 "model); only train.* settings can be overridden", last)
+            apply_override(saved, item)
+        validate(saved)
         cfg = saved
+        if resume_overrides:
+            (out / "config.json").write_text(cfg.to_json())
     else:
         if len(cfg.model.classes) != 1:
             raise TLNetError("only one class per model is supported (model.classes)")
@@ -189,6 +200,8 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         order = np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))
         inp = cache[eligible[order[pos]]]
         rng = np.random.default_rng([cfg.train.seed, 1_000_003, it])
+        if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
+            inp = inp.flip()
         losses = model.forward_train(inp, stage, rng)
         loss = sum(losses.values())
         if not torch.isfinite(loss):

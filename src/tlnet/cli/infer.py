@@ -12,6 +12,7 @@ def register(sub) -> None:
     p.add_argument("--split", default="val")
     p.add_argument("--out", required=True, help="result folder")
     p.add_argument("--device", default="auto")
+    p.add_argument("--force", action="store_true", help="replace result files already in OUT")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -19,7 +20,8 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..inference import run_inference
 
-    res = run_inference(args.checkpoint, args.data, args.split, args.out, args.device, not args.no_progress)
+    res = run_inference(args.checkpoint, args.data, args.split, args.out, args.device, not args.no_progress,
+                        overwrite=args.force)
     print(f"{res['mode']} checkpoint: {res['detections']} detections in {res['frames']} frames, "
           f"{res['seconds_per_frame'] * 1000:.0f} ms/frame -> {args.out}")
     return 0

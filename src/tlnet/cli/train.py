@@ -14,7 +14,8 @@ def register(sub) -> None:
     p.add_argument("--mode", choices=("mono", "stereo"), default="stereo")
     p.add_argument("--preset", default="cpu", help="configuration preset: paper, cpu, tiny (default: cpu)")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt with its saved config (--set may still change train.* "
+                        "settings, e.g. a longer train.stage_iters)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
     p.add_argument("--max-iterations", type=int, default=None, help="stop after this many iterations (schedule unchanged)")
@@ -26,11 +27,13 @@ def run(args) -> int:
     from ..config import make_config
     from ..training import train
 
-    cfg = make_config(args.preset, args.overrides, mode=args.mode)
+    # on --resume the checkpoint's configuration is used; --set may change train.* settings only
+    cfg = make_config(args.preset, [] if args.resume else args.overrides, mode=args.mode)
     if not args.resume:
         print("resolved config:\n" + cfg.to_json())
     res = train(cfg, args.data, args.split, args.out, resume=args.resume, val_split=args.val_split,
-                progress=not args.no_progress, max_iterations=args.max_iterations)
+                progress=not args.no_progress, max_iterations=args.max_iterations,
+                resume_overrides=args.overrides if args.resume else ())
     print(f"trained {res['iterations']} iterations in {res['seconds']:.0f} s "
           f"({res['iterations_per_second']:.2f} it/s); checkpoint: {args.out}/last.pt")
     for row in res["val"]:

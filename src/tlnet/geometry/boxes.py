@@ -143,3 +143,16 @@ def bev_axis_aligned(boxes) -> np.ndarray:
     """(N, 4) axis-aligned BEV extents ``(x1, z1, x2, z2)`` enclosing each footprint."""
     fp = bev_corners(boxes)
     return np.concatenate([fp.min(axis=1), fp.max(axis=1)], axis=1)
+
+
+def mirror_boxes(boxes) -> np.ndarray:
+    """Boxes of the scene mirrored in the plane x = 0 (the camera's y-z plane).
+
+    x -> -x, and the heading (cos ry, -sin ry) in (x, z) becomes (-cos ry, -sin ry),
+    i.e. ry -> pi - ry (wrapped). Used by the horizontal-flip augmentation together with
+    :func:`tlnet.geometry.camera.mirror_projection`. (N, 7) -> (N, 7).
+    """
+    b = as_boxes(boxes).copy()
+    b[:, 0] = -b[:, 0]
+    b[:, 6] = wrap_angle(np.pi - b[:, 6])
+    return b

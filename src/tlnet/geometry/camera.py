@@ -125,3 +125,17 @@ def project_box3d_to_2d(boxes, P, image_size=None):
         trunc = np.where(full_area > 0, 1.0 - clip_area / full_area, 1.0)
     trunc = np.where(outside | ~any_valid, 1.0, np.clip(trunc, 0.0, 1.0))
     return clipped, trunc
+
+
+def mirror_projection(P, image_width: int) -> np.ndarray:
+    """Projection of the mirrored world (x -> -x) into the horizontally flipped image.
+
+    With pixel centres at integer columns, flipping an image of width W maps column u to
+    W - 1 - u, so ``P' = F @ P @ M`` with F = [[-1, 0, W - 1], [0, 1, 0], [0, 0, 1]] and
+    M = diag(-1, 1, 1, 1). In a stereo pair the flipped *right* image becomes the new
+    left view (its camera is now on the left), so P2' = mirror(P3) and P3' = mirror(P2).
+    (3, 4) -> (3, 4).
+    """
+    F = np.array([[-1.0, 0.0, image_width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    M = np.diag([-1.0, 1.0, 1.0, 1.0])
+    return F @ np.asarray(P, dtype=np.float64) @ M

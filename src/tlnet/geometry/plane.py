@@ -37,3 +37,10 @@ def height_above_plane(plane, points):
     pts = np.asarray(points, dtype=np.float64)
     # with b < 0 the normal points up, so the signed distance is already "height"
     return pts @ p[:3] + p[3]
+
+
+def mirror_plane(plane) -> np.ndarray:
+    """The ground plane of the scene mirrored in x = 0: (a, b, c, d) -> (-a, b, c, d)."""
+    p = np.asarray(plane, dtype=np.float64).copy()
+    p[0] = -p[0]
+    return p

@@ -20,6 +20,7 @@ Conventions:
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 FUSIONS = ("reweight", "add", "concat")
 
@@ -48,10 +49,20 @@ def coherence_scores(left: torch.Tensor, right: torch.Tensor, variant: str = "co
     return s.clamp_min(0.0) if variant == "official" else s
 
 
-def fuse(left: torch.Tensor, right: torch.Tensor, method: str = "reweight", variant: str = "cosine"):
-    """Fuse RoI pairs (K, C, H, W): "reweight" (TLNet), "add", or "concat" (-> 2C channels)."""
+def fuse(left: torch.Tensor, right: torch.Tensor, method: str = "reweight", variant: str = "cosine",
+         pool: int = 1):
+    """Fuse RoI pairs (K, C, H, W): "reweight" (TLNet), "add", or "concat" (-> 2C channels).
+
+    ``pool > 1``: the crops are ``pool`` times finer than the head's input; the coherence
+    is measured on the fine crops (the official code crops 16x16 / 32x32 for the 5x5 / 7x7
+    heads), then both views are average-pooled by ``pool`` before fusing. Since s_i is
+    constant over a channel, ``s_i * pool(F_l_i + F_r_i) = pool(s_i F_l_i + s_i F_r_i)``.
+    Returns (K, C or 2C, H / pool, W / pool).
+    """
+    s = coherence_scores(left, right, variant)[:, :, None, None] if method == "reweight" else None
+    if pool > 1:
+        left, right = F.avg_pool2d(left, pool), F.avg_pool2d(right, pool)
     if method == "reweight":
-        s = coherence_scores(left, right, variant)[:, :, None, None]
         return s * (left + right)  # = s F_l + s F_r with one multiplication
     if method == "add":
         return left + right

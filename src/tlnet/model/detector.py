@@ -21,7 +21,7 @@ from torch import nn
 from torchvision.ops import nms, roi_align
 
 from ..config import ModelConfig
-from ..geometry import project_box3d_to_2d
+from ..geometry import mirror_boxes, mirror_plane, mirror_projection, project_box3d_to_2d
 from .anchors import (
     anchor_grid, bev_extents, centre_cells, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors,
     from_axis_aligned, iou_bev_axis_aligned, objectness_targets, to_axis_aligned,
@@ -58,6 +58,28 @@ class FrameInput:
     gt_boxes: np.ndarray
     gt_box2d: np.ndarray
     frame_id: str = ""
+    flipped: bool = False
+
+    def flip(self) -> FrameInput:
+        """The horizontally mirrored frame (training augmentation).
+
+        The scene is mirrored in x = 0 and both images are flipped. In stereo the flipped
+        right image becomes the new left one (its camera is now the left camera), so the
+        pair is swapped and P2/P3 exchange roles; the baseline and the sign of the
+        disparity are unchanged. Mirroring twice gives the original frame back.
+        """
+        width = self.image_size[0]
+        boxes = mirror_boxes(self.gt_boxes)
+        if self.P3 is None:
+            P2, P3, images = mirror_projection(self.P2, width), None, self.images.flip(-1)
+            box2d = self.gt_box2d.copy()
+            box2d[:, [0, 2]] = (width - 1.0) - self.gt_box2d[:, [2, 0]]
+        else:
+            P2, P3 = mirror_projection(self.P3, width), mirror_projection(self.P2, width)
+            images = self.images.flip(-1)[[1, 0]]
+            box2d = project_box3d_to_2d(boxes, P2, self.image_size)[0] if len(boxes) else self.gt_box2d.copy()
+        return FrameInput(images, P2, P3, self.image_size, mirror_plane(self.plane), boxes, box2d, self.frame_id,
+                          not self.flipped)
 
 
 def preprocess(image: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
@@ -140,21 +162,26 @@ class TLNet(nn.Module):
         rois = np.concatenate([np.full((len(b2d), 1), float(batch_index)), b2d], axis=1)
         return torch.from_numpy(rois).float().to(self.device)
 
-    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, size: int, fusion: str):
+    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, size: int, fusion: str,
+                     pool: int = 1):
         """RoIAlign of 3D boxes on the left map (and right map, fused, in stereo).
 
         fmap: (1 or 2, C, H_in, W_in) with the left view at batch index 0 and the right
-        at 1. Returns (N, C', size, size).
+        at 1. In stereo the pair is cropped at ``size * pool`` so that the coherence is
+        measured on the finer grid (see :func:`tlnet.model.coherence.fuse`).
+        Returns (N, C', size, size).
         """
         rois = [self._rois(boxes, inp.P2, inp.image_size, 0)]
         if self.stereo:
             rois.append(self._rois(boxes, inp.P3, inp.image_size, 1))
-        crops = roi_align(fmap, torch.cat(rois), output_size=size, spatial_scale=1.0, sampling_ratio=2,
+        else:
+            pool = 1
+        crops = roi_align(fmap, torch.cat(rois), output_size=size * pool, spatial_scale=1.0, sampling_ratio=2,
                           aligned=True)
         if not self.stereo:
             return crops
         left, right = crops.split(len(boxes))
-        return fuse(left, right, fusion, self.cfg.coherence)
+        return fuse(left, right, fusion, self.cfg.coherence, pool)
 
     # ------------------------------------------------------------------ stages
 
@@ -239,7 +266,8 @@ class TLNet(nn.Module):
         rpn_map = self.bottleneck(feat)
         sel = np.concatenate([pos_idx, neg_idx])
         # the loss needs gradients on the sampled anchors only
-        s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size, cfg.fusion_rpn))
+        s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size, cfg.fusion_rpn,
+                                                    cfg.coherence_pool[0]))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1
         losses["rpn_cls"] = _balanced_ce(s_logits, labels)
@@ -252,8 +280,13 @@ class TLNet(nn.Module):
         if stage < 3:
             return losses
         # ---- refinement: proposals from every anchor (no gradient flows into them)
+        # as at inference: no dropout noise in the proposals (and no cost of it on every anchor)
+        rpn_mode = self.rpn.training
+        self.rpn.eval()
         with torch.no_grad():
-            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn))
+            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn,
+                                                    cfg.coherence_pool[0]))
+        self.rpn.train(rpn_mode)
         props, _ = self.proposals(anchors, logits, deltas)
         if cfg.add_gt_proposals and len(gt):
             props = np.concatenate([props, gt], axis=0)
@@ -269,7 +302,8 @@ class TLNet(nn.Module):
         if len(sel) == 0:
             losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
             return losses
-        cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, cfg.refine_roi_size, cfg.fusion_refine))
+        cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, cfg.refine_roi_size, cfg.fusion_refine,
+                                                     cfg.coherence_pool[1]))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
         losses["refine_cls"] = _balanced_ce(cls, labels)
@@ -293,11 +327,12 @@ class TLNet(nn.Module):
         if len(anchors) == 0:
             return empty
         logits, deltas = self.rpn(self.roi_features(self.bottleneck(feat), anchors, inp, cfg.rpn_roi_size,
-                                                    cfg.fusion_rpn))
+                                                    cfg.fusion_rpn, cfg.coherence_pool[0]))
         props, _ = self.proposals(anchors, logits, deltas)
         if len(props) == 0:
             return empty
-        cls, box, ori = self.refine(self.roi_features(feat, props, inp, cfg.refine_roi_size, cfg.fusion_refine))
+        cls, box, ori = self.refine(self.roi_features(feat, props, inp, cfg.refine_roi_size, cfg.fusion_refine,
+                                                     cfg.coherence_pool[1]))
         scores = torch.softmax(cls.float(), 1)[:, 1].cpu()
         deltas = torch.cat([box, ori], 1).double().cpu().numpy()
         boxes = decode_refine(props, deltas, cfg.orientation)

@@ -1,0 +1,75 @@
+"""Overfit check: train on a few frames and evaluate on the same frames.
+
+If a model cannot memorise a handful of frames, targets, decoding or export disagree and
+no other figure can be trusted. KITTI's R11 rule caps AP when a split holds few ground
+truths (docs/evaluation.md), so the check takes the training frames with the most
+*moderate* cars.
+
+Usage:
+    python benchmarks/overfit.py --data ROOT --out RUN [--frames 16] [--mode mono]
+        [--set train.stage_iters=100,200,3000,200 ...]
+
+Prints the chosen frame ids, the validation AP logged during training (RUN/val.csv) and
+the final paper-style tables on those frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from tlnet.config import make_config
+from tlnet.data.dataset import KittiDataset
+from tlnet.demo import paper_tables
+from tlnet.evaluation import evaluate
+from tlnet.evaluation.kitti import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
+from tlnet.inference import load_model, predict_dataset
+from tlnet.training import train
+
+# memorising needs no regularisation; the flip would show every frame two ways
+DEFAULTS = ["model.dropout=0.0", "train.flip=0.0", "train.stage_iters=100,200,3000,200", "train.val_every=800"]
+
+
+def moderate_count(objects, cls="Car") -> int:
+    o = objects.of_type(cls)
+    height = o.box2d[:, 3] - o.box2d[:, 1]
+    ok = (o.occluded <= MAX_OCCLUSION[1]) & (o.truncated <= MAX_TRUNCATION[1]) & (height > MIN_HEIGHT[1])
+    return int(ok.sum())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--mode", default="mono", choices=("mono", "stereo"))
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args()
+    ds = KittiDataset(args.data, args.split)
+    counts = np.array([moderate_count(ds.labels(fid)) for fid in ds.ids])
+    chosen = sorted(ds.ids[i] for i in np.argsort(-counts, kind="stable")[: args.frames])
+    print(f"{len(chosen)} frames with {int(np.sort(counts)[::-1][: args.frames].sum())} moderate cars: "
+          + " ".join(chosen))
+    out = Path(args.out)
+    cfg = make_config(args.preset, DEFAULTS + [f"train.val_frames={len(chosen)}"] + args.overrides, mode=args.mode)
+    if not (out / "final.pt").exists():
+        train(cfg, args.data, chosen, out, resume=(out / "last.pt").exists(), val_split=chosen)
+    model, _ = load_model(out / "final.pt", "cpu")
+    eval_ds = KittiDataset(args.data, chosen, stereo=args.mode == "stereo")
+    gts, dets = [], []
+    for fid, objects in predict_dataset(model, eval_ds, progress=False):
+        gts.append(eval_ds.labels(fid))
+        dets.append(objects)
+    res = evaluate(gts, dets)
+    (out / "overfit_eval.json").write_text(json.dumps(res, indent=1, default=float))
+    print((out / "val.csv").read_text() if (out / "val.csv").exists() else "")
+    print(paper_tables({f"{args.mode} on its {len(chosen)} training frames": res}))
+
+
+if __name__ == "__main__":
+    main()
