@@ -21,6 +21,9 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         res = json.loads((out / mode / "eval.json").read_text())
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3
         assert (out / mode / "final.pt").exists()
+    pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
+    assert any(p.endswith("_stereo.png") for p in pictures) and any(p.endswith("_mono.png") for p in pictures)
+    assert any(p.endswith("_coherence.png") for p in pictures) and "coherence score s_i" in report
     stamp = (out / "mono" / "final.pt").stat().st_mtime_ns
     assert main(args) == 0  # second run reuses the trained models
     assert (out / "mono" / "final.pt").stat().st_mtime_ns == stamp

@@ -182,7 +182,7 @@ def _tiny() -> Config:
 def _demo() -> Config:
     c = _cpu()
     c.preset = "demo"
-    c.train.stage_iters = (100, 200, 600, 100)  # mono and stereo both train within the demo's 10 minutes
+    c.train.stage_iters = (100, 200, 500, 100)  # mono and stereo both train within the demo's 10 minutes
     c.train.checkpoint_every = 200
     return c
 

@@ -105,6 +105,18 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
         shown += 1
         if shown == 3:
             break
+    coherence = None
+    if pictures:  # the paper's channel figure for the stereo model's best box on the first pictured frame
+        from .model.detector import make_input
+        from .viz import save_coherence_figure
+
+        fid = pictures[0].stem.rsplit("_", 1)[0]
+        frame = ds[ds.ids.index(fid)]
+        try:
+            coherence = out / "pictures" / f"{fid}_coherence.png"
+            save_coherence_figure(coherence, models["stereo"], make_input(frame, models["stereo"].cfg))
+        except ValueError:  # no proposal on the frame (an untrained toy model)
+            coherence = None
     report = out / "report.md"
     lines = ["# tlnet demo report", "",
              f"Synthetic scenes: {frames} frames (seed {seed}), half for training and half for evaluation; "
@@ -116,7 +128,14 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     for mode in MODES:
         for png in sorted((out / "curves" / mode).glob("*.png")):
             lines.append(f"![{mode} {png.stem}]({png.relative_to(out)})")
-    lines += ["", "## Pictures", ""] + [f"![{p.stem}]({p.relative_to(out)})" for p in pictures]
+    lines += ["", "## Pictures", "",
+              "Boxes on the left and right images and a bird's-eye view with the camera frustum "
+              "(green: ground truth, orange: predictions scoring at least "
+              f"{PICTURE_MIN_SCORE}).", ""] + [f"![{p.stem}]({p.relative_to(out)})" for p in pictures]
+    if coherence is not None:
+        lines += ["", "Left (top) and right (bottom) refinement RoI of the stereo model's best box, a few "
+                  "channels with their coherence score s_i (the paper's channel figure):", "",
+                  f"![coherence]({coherence.relative_to(out)})"]
     lines += ["", f"Wall time of this invocation: {time.time() - t0:.0f} s; steps: {timing or 'all reused'}", ""]
     report.write_text("\n".join(lines))
     return {"results": results, "seconds": time.time() - t0, "report": report, "timing": timing}

@@ -1,0 +1,87 @@
+"""Where a detector loses AP: the same detections with one box attribute replaced by the truth.
+
+Usage:
+    python benchmarks/error_breakdown.py --data ROOT --results DIR [--split val] [--metric 3d --iou 0.5]
+
+Each detection is matched to the nearest ground-truth Car of its frame in bird's-eye view
+(centre distance < 2 m); for matched detections the yaw, the size, the depth or all of
+the box is replaced by the ground truth's, and the AP is recomputed (moderate, R11).
+The gain of each row tells which error costs most. Also prints median errors of the
+matched detections per depth range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+
+import numpy as np
+
+from tlnet.data.dataset import KittiDataset
+from tlnet.data.kitti import read_labels
+from tlnet.evaluation import evaluate
+
+VARIANTS = {"as predicted": (), "true yaw": ("yaw",), "true size": ("size",), "true depth": ("z",),
+            "true yaw + size": ("yaw", "size"), "true box (score and recall only)": ("yaw", "size", "z", "xy")}
+
+
+def _nearest(det, gt):
+    d = np.hypot(det.boxes[:, None, 0] - gt.boxes[None, :, 0], det.boxes[:, None, 2] - gt.boxes[None, :, 2])
+    j = d.argmin(axis=1)
+    return j, d[np.arange(len(det.boxes)), j] < 2.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--results", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--metric", default="3d", choices=("3d", "bev"))
+    ap.add_argument("--iou", default="0.5")
+    args = ap.parse_args()
+    ds = KittiDataset(args.data, args.split)
+    gts = [ds.labels(fid) for fid in ds.ids]
+    dets = [read_labels(f"{args.results}/{fid}.txt", require_score=True) for fid in ds.ids]
+    print(f"AP_{args.metric.upper()}@{args.iou} moderate R11, {len(ds)} frames")
+    for name, fields in VARIANTS.items():
+        fixed = []
+        for gt, det in zip(gts, dets):
+            det, cars = copy.deepcopy(det), gt.of_type("Car")
+            if len(det.boxes) and len(cars.boxes) and fields:
+                j, ok = _nearest(det, cars)
+                src = cars.boxes[j[ok]]
+                if "yaw" in fields:
+                    det.boxes[ok, 6] = src[:, 6]
+                if "size" in fields:
+                    det.boxes[ok, 3:6] = src[:, 3:6]
+                if "z" in fields:
+                    det.boxes[ok, 2] = src[:, 2]
+                if "xy" in fields:
+                    det.boxes[ok, 0:2] = src[:, 0:2]
+            fixed.append(det)
+        ap_value = evaluate(gts, fixed)["Car"][args.metric][args.iou]["R11"]["moderate"]
+        print(f"  {name:34s} {ap_value:6.2f}")
+    rows = []
+    for gt, det in zip(gts, dets):
+        cars = gt.of_type("Car")
+        if not len(det.boxes) or not len(cars.boxes):
+            continue
+        d = np.hypot(det.boxes[:, None, 0] - cars.boxes[None, :, 0], det.boxes[:, None, 2] - cars.boxes[None, :, 2])
+        i = d.argmin(axis=0)
+        ok = d[i, np.arange(len(cars.boxes))] < 2.0
+        for g, k in zip(np.flatnonzero(ok), i[ok]):
+            p, t = det.boxes[k], cars.boxes[g]
+            yaw = abs((p[6] - t[6] + np.pi / 2) % np.pi - np.pi / 2)  # axis error, heading flips ignored
+            rows.append((t[2], abs(p[2] - t[2]), abs(p[0] - t[0]), np.degrees(yaw), abs(p[5] - t[5])))
+    r = np.array(rows).reshape(-1, 5)
+    print("matched cars (nearest detection within 2 m): median |dz| m, |dx| m, yaw-axis error deg, |dl| m")
+    for lo in range(0, 70, 10):
+        m = (r[:, 0] >= lo) & (r[:, 0] < lo + 10)
+        if m.any():
+            med = np.median(r[m, 1:], axis=0)
+            print(f"  z {lo:2d}-{lo + 10:2d} m: n {m.sum():4d}  |dz| {med[0]:.2f}  |dx| {med[1]:.2f}  "
+                  f"yaw {med[2]:5.1f}  |dl| {med[3]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
