@@ -7,7 +7,7 @@ truths (docs/evaluation.md), so the check takes the training frames with the mos
 
 Usage:
     python benchmarks/overfit.py --data ROOT --out RUN [--frames 16] [--mode mono]
-        [--set train.stage_iters=100,200,3000,200 ...]
+        [--set train.stage_iters=100,200,3000,1200 ...]
 
 Prints the chosen frame ids, the validation AP logged during training (RUN/val.csv) and
 the final paper-style tables on those frames.
@@ -30,7 +30,7 @@ from tlnet.inference import load_model, predict_dataset
 from tlnet.training import train
 
 # memorising needs no regularisation; the flip would show every frame two ways
-DEFAULTS = ["model.dropout=0.0", "train.flip=0.0", "train.stage_iters=100,200,3000,200", "train.val_every=800"]
+DEFAULTS = ["model.dropout=0.0", "train.flip=0.0", "train.stage_iters=100,200,3000,1200", "train.val_every=800"]
 
 
 def moderate_count(objects, cls="Car") -> int:
