@@ -7,8 +7,8 @@ same split with ``tlnet eval``'s code, and printed as Markdown tables (R11, as t
         --rows mono,stereo,add,concat [--preset cpu] [--set key=value ...]
 
 Rows: ``mono`` (baseline), ``stereo`` (TLNet, coherence reweighting), ``add`` and
-``concat`` (stereo with plain addition / concatenation in both stages), ``stereo_s7``
-(reweighting with s_i measured on the heads' 5x5 / 7x7 crops, ``model.coherence_pool=1,1``). A row whose
+``concat`` (stereo with plain addition / concatenation in both stages), ``stereo_s28``
+(reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``). A row whose
 ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
 after an interruption (training itself resumes with ``tlnet train --resume``).
 """
@@ -29,8 +29,9 @@ ROWS = {  # the extra tlnet train arguments of each row
     "stereo": ["--mode", "stereo"],
     "add": ["--mode", "stereo", "--set", "model.fusion_rpn=add", "--set", "model.fusion_refine=add"],
     "concat": ["--mode", "stereo", "--set", "model.fusion_rpn=concat", "--set", "model.fusion_refine=concat"],
-    # reweighting with s_i measured on the heads' own 5x5 / 7x7 crops instead of the finer grid
-    "stereo_s7": ["--mode", "stereo", "--set", "model.coherence_pool=1,1"],
+    # reweighting with s_i measured on 28x28 refinement crops (the official code's finer grid);
+    # more than twice the training time of the other rows on a CPU
+    "stereo_s28": ["--mode", "stereo", "--set", "model.coherence_pool=1,4"],
 }
 
 

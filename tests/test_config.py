@@ -36,7 +36,7 @@ def test_checkpoints_without_newer_keys_keep_the_behaviour_they_were_trained_wit
 
     cfg = config_from_dict({"model": {"mode": "stereo"}, "train": {}})
     assert cfg.model.coherence_pool == (1, 1) and cfg.train.flip == 0.0
-    assert config_from_dict(make_config("cpu").to_dict()).model.coherence_pool == (1, 4)
+    assert config_from_dict(make_config("paper").to_dict()).model.coherence_pool == (3, 4)
 
 
 def test_bad_flip_probability_and_coherence_pool_are_rejected():

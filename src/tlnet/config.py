@@ -142,9 +142,10 @@ def _cpu() -> Config:
     m.objectness_radius = 0.8
     m.anchor_stride = 0.5
     m.dropout = 0.2  # short schedules learn faster with less dropout
-    # fine coherence crops for the ~256 refinement RoIs only: the RPN's ~10,000 anchor pairs
-    # at 15x15 would cost more than the backbone on this CPU
-    m.coherence_pool = (1, 4)
+    # s_i on the heads' own crops: finer crops (e.g. 1,4 = 28x28 for refinement) scored higher
+    # on synthetic data but more than double a training step on this CPU (RoIAlign backward),
+    # which breaks the 30-minute budget (docs/results.md)
+    m.coherence_pool = (1, 1)
     t = c.train
     t.stage_iters = (500, 1000, 3400, 500)  # stereo alone on 2 cores: under 30 min (docs/results.md)
     t.lr = 1e-3
