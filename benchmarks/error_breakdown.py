@@ -25,8 +25,13 @@ VARIANTS = {"as predicted": (), "true yaw": ("yaw",), "true size": ("size",), "t
             "true yaw + size": ("yaw", "size"), "true box (score and recall only)": ("yaw", "size", "z", "xy")}
 
 
+def _bev_distance(det, gt) -> np.ndarray:
+    """(D, G) bird's-eye-view distances between detection and ground-truth centres."""
+    return np.hypot(det.boxes[:, None, 0] - gt.boxes[None, :, 0], det.boxes[:, None, 2] - gt.boxes[None, :, 2])
+
+
 def _nearest(det, gt):
-    d = np.hypot(det.boxes[:, None, 0] - gt.boxes[None, :, 0], det.boxes[:, None, 2] - gt.boxes[None, :, 2])
+    d = _bev_distance(det, gt)
     j = d.argmin(axis=1)
     return j, d[np.arange(len(det.boxes)), j] < 2.0
 
@@ -66,7 +71,7 @@ def main() -> None:
         cars = gt.of_type("Car")
         if not len(det.boxes) or not len(cars.boxes):
             continue
-        d = np.hypot(det.boxes[:, None, 0] - cars.boxes[None, :, 0], det.boxes[:, None, 2] - cars.boxes[None, :, 2])
+        d = _bev_distance(det, cars)
         i = d.argmin(axis=0)
         ok = d[i, np.arange(len(cars.boxes))] < 2.0
         for g, k in zip(np.flatnonzero(ok), i[ok]):

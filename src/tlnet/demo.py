@@ -88,7 +88,7 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     pictures = []
     ds = KittiDataset(data, "val", stereo=True)
     models = {mode: load_model(out / mode / "final.pt", "cpu")[0] for mode in MODES}
-    shown = 0
+    shown, first_frame = 0, None
     for i in range(len(ds)):
         frame = ds[i]
         gt = frame.labels.of_type("Car").boxes
@@ -102,19 +102,19 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
                                   pred.score[confident],
                                   title=f"{frame.frame_id} {mode} (green: ground truth, orange: prediction)")
             pictures.append(path)
+        if first_frame is None:
+            first_frame = frame
         shown += 1
         if shown == 3:
             break
     coherence = None
-    if pictures:  # the paper's channel figure for the stereo model's best box on the first pictured frame
+    if first_frame is not None:  # the paper's channel figure for the stereo model's best box there
         from .model.detector import make_input
         from .viz import save_coherence_figure
 
-        fid = pictures[0].stem.rsplit("_", 1)[0]
-        frame = ds[ds.ids.index(fid)]
         try:
-            coherence = out / "pictures" / f"{fid}_coherence.png"
-            save_coherence_figure(coherence, models["stereo"], make_input(frame, models["stereo"].cfg))
+            coherence = out / "pictures" / f"{first_frame.frame_id}_coherence.png"
+            save_coherence_figure(coherence, models["stereo"], make_input(first_frame, models["stereo"].cfg))
         except ValueError:  # no proposal on the frame (an untrained toy model)
             coherence = None
     report = out / "report.md"
