@@ -8,7 +8,9 @@ same split with ``tlnet eval``'s code, and printed as Markdown tables (R11, as t
 
 Rows: ``mono`` (baseline), ``stereo`` (TLNet, coherence reweighting), ``add`` and
 ``concat`` (stereo with plain addition / concatenation in both stages), ``stereo_s28``
-(reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``). A row whose
+(reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``),
+``stereo_official`` (the official code's mean-centred, clamped coherence) and ``mono_long``
+(mono with the 7,200 iterations its 30-minute budget holds; the other rows run 5,400). A row whose
 ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
 after an interruption (training itself resumes with ``tlnet train --resume``).
 """
@@ -32,6 +34,11 @@ ROWS = {  # the extra tlnet train arguments of each row
     # reweighting with s_i measured on 28x28 refinement crops (the official code's finer grid);
     # more than twice the training time of the other rows on a CPU
     "stereo_s28": ["--mode", "stereo", "--set", "model.coherence_pool=1,4"],
+    # TLNet with the official code's coherence (mean-centred per channel, clamped at 0)
+    "stereo_official": ["--mode", "stereo", "--set", "model.coherence=official"],
+    # mono at equal *time* rather than equal iterations: a mono step costs less, so its
+    # 30-minute budget holds 7,200 iterations (4.23 it/s even with another run on the other core)
+    "mono_long": ["--mode", "mono", "--set", "train.stage_iters=650,1350,4550,650"],
 }
 
 
@@ -40,6 +47,18 @@ def run(cmd: list) -> float:
     t = time.time()
     subprocess.run(cmd, check=True)
     return time.time() - t
+
+
+def without_model_sets(argv: list) -> list:
+    """``argv`` without its ``--set model.*`` pairs."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] == "--set" and argv[i + 1].startswith("model."):
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
 
 
 def main() -> None:
@@ -51,6 +70,8 @@ def main() -> None:
     ap.add_argument("--split", default="train")
     ap.add_argument("--val-split", default="val")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--threads", type=int, default=0, help="torch threads per training (0: default), e.g. 1 "
+                    "when two rows run side by side")
     args = ap.parse_args()
     tlnet = [sys.executable, "-m", "tlnet"]
     out = Path(args.out)
@@ -60,9 +81,14 @@ def main() -> None:
         ckpt, ev = run_dir / "final.pt", run_dir / "eval.json"
         if not (ckpt.exists() and ev.exists()):
             extra = sum((["--set", s] for s in args.overrides), [])
-            resume = ["--resume"] if (run_dir / "last.pt").exists() else []
+            if args.threads:
+                extra += ["--set", f"train.threads={args.threads}"]
+            row = ROWS[name] + extra
+            if (run_dir / "last.pt").exists():
+                # the checkpoint holds the model settings; only train.* ones may be given again
+                row = without_model_sets(row) + ["--resume"]
             t_train = run(tlnet + ["train", "--data", args.data, "--split", args.split, "--preset", args.preset,
-                                   "--out", str(run_dir), "--no-progress"] + ROWS[name] + extra + resume)
+                                   "--out", str(run_dir), "--no-progress"] + row)
             t_infer = run(tlnet + ["infer", "--checkpoint", str(ckpt), "--data", args.data, "--split", args.val_split,
                                    "--out", str(run_dir / "results"), "--no-progress", "--force"])
             run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),

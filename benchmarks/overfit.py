@@ -24,8 +24,7 @@ import numpy as np
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.demo import paper_tables
-from tlnet.evaluation import evaluate
-from tlnet.evaluation.kitti import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
+from tlnet.evaluation import evaluate, in_difficulty
 from tlnet.inference import load_model, predict_dataset
 from tlnet.training import train
 
@@ -35,9 +34,7 @@ DEFAULTS = ["model.dropout=0.0", "train.flip=0.0", "train.stage_iters=100,200,30
 
 def moderate_count(objects, cls="Car") -> int:
     o = objects.of_type(cls)
-    height = o.box2d[:, 3] - o.box2d[:, 1]
-    ok = (o.occluded <= MAX_OCCLUSION[1]) & (o.truncated <= MAX_TRUNCATION[1]) & (height > MIN_HEIGHT[1])
-    return int(ok.sum())
+    return int(in_difficulty(o.box2d[:, 3] - o.box2d[:, 1], o.occluded, o.truncated, "moderate").sum())
 
 
 def main() -> None:

@@ -35,7 +35,7 @@ def test_checkpoints_without_newer_keys_keep_the_behaviour_they_were_trained_wit
     from tlnet.config import config_from_dict
 
     cfg = config_from_dict({"model": {"mode": "stereo"}, "train": {}})
-    assert cfg.model.coherence_pool == (1, 1) and cfg.train.flip == 0.0
+    assert cfg.model.coherence_pool == (1, 1) and cfg.train.flip == 0.0 and cfg.model.roi_sampling == 2
     assert config_from_dict(make_config("paper").to_dict()).model.coherence_pool == (3, 4)
 
 

@@ -246,6 +246,14 @@ def test_difficulty_filters_height_occlusion_truncation():
     # detecting them all perfectly: 100 at every level (ignored GT absorb their detections)
     res = evaluate(base + gt, perfect(base) + perfect(gt))
     assert all(v == pytest.approx(100.0) for v in aps(res).values())
+    # the public rule (used by the synthetic generator and benchmarks) agrees case by case
+    from tlnet.evaluation import in_difficulty
+
+    h, occ, tr = (np.array(v) for v in zip(*[c for c, _ in extra]))
+    for k, d in enumerate(DIFFS):
+        want = np.array([d[0] in lv for _, lv in extra])
+        np.testing.assert_array_equal(in_difficulty(h, occ, tr, k), want)
+        np.testing.assert_array_equal(in_difficulty(h, occ, tr, d), want)
 
 
 # ----------------------------------------------------------------------------- AOS and AP_LOC

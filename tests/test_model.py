@@ -241,6 +241,45 @@ def test_inference_writes_kitti_files_the_evaluator_reads(scene, tmp_path):
     assert (tmp_path / "res" / "000000.txt").read_text() == before["000000.txt"]
 
 
+def test_infer_set_changes_inference_keys_only(scene, tmp_path, capsys):
+    from tlnet.cli import main
+    from tlnet.inference import load_model
+
+    cfg = make_config("tiny", mode="mono")
+    train(cfg, scene, "train", tmp_path / "run", progress=False)
+    ckpt = str(tmp_path / "run" / "final.pt")
+    model, c = load_model(ckpt, "cpu", ["model.score_threshold=2.0", "model.roi_sampling=1"])
+    assert c.model.score_threshold == 2.0 and model.cfg.roi_sampling == 1
+    # a threshold above every softmax score leaves every result file empty
+    base = ["infer", "--checkpoint", ckpt, "--data", str(scene), "--split", "train", "--no-progress"]
+    assert main(base + ["--out", str(tmp_path / "none"), "--set", "model.score_threshold=1.01"]) == 0
+    assert all(f.read_text() == "" for f in (tmp_path / "none").glob("*.txt"))
+    assert len(list((tmp_path / "none").glob("*.txt"))) == 2
+    # keys that shape the network (or training) cannot change on a trained checkpoint
+    for bad in ("model.rpn_fc=64", "train.lr=1", "model.mode=stereo"):
+        assert main(base + ["--out", str(tmp_path / "bad"), "--set", bad]) == 2
+        assert "cannot change at inference" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_roi_sampling_reaches_roialign(scene):
+    """sampling_ratio 1 samples the bin centre only: on a map that is linear in x the
+    bin average equals the centre value, so both settings agree; on a quadratic map
+    they differ by the bilinear samples' spread."""
+    cfg = make_config("tiny", mode="mono").model
+    inp = make_input(KittiDataset(scene, "train")[0], cfg)
+    xs = torch.arange(cfg.image_width, dtype=torch.float32)
+    outs = {}
+    for sr in (1, 2):
+        cfg.roi_sampling = sr
+        model = TLNet(cfg)
+        lin = xs.expand(1, 1, cfg.image_height, cfg.image_width).contiguous()
+        quad = (xs ** 2).expand(1, 1, cfg.image_height, cfg.image_width).contiguous()
+        outs[sr] = [model.roi_features(m, CARS, inp, 3, "add") for m in (lin, quad)]
+    torch.testing.assert_close(outs[1][0], outs[2][0], atol=1e-3, rtol=1e-5)
+    assert (outs[2][1] - outs[1][1]).abs().max() > 1e-2
+
+
 def test_perfect_objectness_keeps_an_anchor_for_every_car(scene):
     """With the ground-truth objectness map as prediction, the anchors that survive the
     filter and the max_anchors cap still contain a positive (BEV IoU >= 0.5) for each car."""

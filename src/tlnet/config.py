@@ -51,6 +51,7 @@ class ModelConfig:
     max_anchors: int = 60000  # cap after the objectness filter (highest probability first)
     # -- RPN
     rpn_roi_size: int = 5
+    roi_sampling: int = 2  # RoIAlign sampling points per bin and axis (both stages)
     rpn_fc: int = 256
     rpn_pos_iou: float = 0.5  # BEV IoU (axis-aligned, GT ortho-rotated) for positives
     rpn_neg_iou: float = 0.4  # and below this for negatives
@@ -256,6 +257,8 @@ def validate(cfg: Config) -> None:
             raise TLNetError(f"{key} must be one of {', '.join(allowed)}, got '{val}'")
     if len(m.coherence_pool) != 2 or min(m.coherence_pool) < 1:
         raise TLNetError(f"model.coherence_pool needs 2 entries >= 1 (RPN, refinement), got {m.coherence_pool}")
+    if m.roi_sampling < 1:
+        raise TLNetError(f"model.roi_sampling must be >= 1, got {m.roi_sampling}")
     if not 0.0 <= cfg.train.flip <= 1.0:
         raise TLNetError(f"train.flip is a probability in [0, 1], got {cfg.train.flip}")
     if len(m.widths) != 5 or len(m.convs_per_block) != 5:
@@ -268,7 +271,23 @@ def validate(cfg: Config) -> None:
 
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
 # trained with this value (not with today's default).
-LEGACY_VALUES = {"model": {"coherence_pool": (1, 1)}, "train": {"flip": 0.0}}
+LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2}, "train": {"flip": 0.0}}
+
+# Model settings that only steer inference (no parameter depends on them): the ones
+# ``tlnet infer --set`` may change on a trained checkpoint.
+INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
+                  "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold")
+
+
+def apply_inference_overrides(cfg: Config, overrides) -> None:
+    """Apply ``model.KEY=value`` overrides of :data:`INFERENCE_KEYS` to a checkpoint's config."""
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if key not in {f"model.{k}" for k in INFERENCE_KEYS}:
+            raise TLNetError(f"'{key}' cannot change at inference (a trained model's keys: "
+                             f"{', '.join('model.' + k for k in INFERENCE_KEYS)})")
+        apply_override(cfg, item)
+    validate(cfg)
 
 
 def config_from_dict(d: dict) -> Config:

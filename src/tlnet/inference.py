@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import config_from_dict
+from .config import apply_inference_overrides, config_from_dict
 from .data.dataset import KittiDataset
 from .data.kitti import Objects, write_labels
 from .errors import TLNetError
@@ -22,12 +22,17 @@ from .geometry import alpha_from_ry, project_box3d_to_2d
 from .model.detector import TLNet, make_input
 
 
-def load_model(checkpoint, device: str = "auto"):
-    """(model in eval mode, Config) from a training checkpoint (mono or stereo)."""
+def load_model(checkpoint, device: str = "auto", overrides=()):
+    """(model in eval mode, Config) from a training checkpoint (mono or stereo).
+
+    ``overrides``: ``model.KEY=value`` items for inference-only keys (thresholds, caps,
+    NMS), see :data:`tlnet.config.INFERENCE_KEYS`.
+    """
     from .training import load_checkpoint_file, resolve_device
 
     state = load_checkpoint_file(checkpoint)
     cfg = config_from_dict(state["config"])
+    apply_inference_overrides(cfg, overrides)
     model = TLNet(cfg.model)
     model.load_state_dict(_compatible_state(model, state["model"]))
     model.to(resolve_device(device)).eval()
@@ -75,13 +80,13 @@ def predict_dataset(model, ds: KittiDataset, progress: bool = True):
 
 
 def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "auto", progress: bool = True,
-                  overwrite: bool = False) -> dict:
+                  overwrite: bool = False, overrides=()) -> dict:
     """Write one KITTI result file per frame of the split (empty when nothing is detected).
 
     Result files already in ``out_dir`` for frames of the split are never replaced
     unless ``overwrite`` is set: the call fails first, naming one of them.
     """
-    model, cfg = load_model(checkpoint, device)
+    model, cfg = load_model(checkpoint, device, overrides)
     ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo", with_labels=False)
     out = Path(out_dir)
     if not overwrite and out.is_dir():

@@ -140,12 +140,6 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
                          out)
     if resume and not last.exists():
         raise TLNetError("nothing to resume: no last.pt in the run folder", out)
-    torch.manual_seed(cfg.train.seed)
-    if cfg.train.threads:
-        torch.set_num_threads(cfg.train.threads)
-    device = resolve_device(cfg.train.device)
-    stereo = cfg.model.mode == "stereo"
-    ds = KittiDataset(data_root, split, stereo=stereo)
     state = None
     if resume:
         state = load_checkpoint_file(last)
@@ -161,7 +155,14 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         cfg = saved
         if resume_overrides:
             (out / "config.json").write_text(cfg.to_json())
-    else:
+    # from here on cfg is the run's configuration (the checkpoint's one on resume)
+    torch.manual_seed(cfg.train.seed)
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    device = resolve_device(cfg.train.device)
+    stereo = cfg.model.mode == "stereo"
+    ds = KittiDataset(data_root, split, stereo=stereo)
+    if not resume:
         if len(cfg.model.classes) != 1:
             raise TLNetError("only one class per model is supported (model.classes)")
         cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])

@@ -127,7 +127,8 @@ def save_coherence_figure(path, model, inp, channels: int = 6) -> dict:
         rois = torch.cat([model._rois(box, inp.P2, inp.image_size, 0), model._rois(box, inp.P3, inp.image_size, 1)])
         # the grid on which the model measures s_i for refinement, so the figure shows its scores
         size = model.cfg.refine_roi_size * model.cfg.coherence_pool[1]
-        crops = roi_align(feat, rois, output_size=size, spatial_scale=1.0, sampling_ratio=2, aligned=True)
+        crops = roi_align(feat, rois, output_size=size, spatial_scale=1.0, sampling_ratio=model.cfg.roi_sampling,
+                          aligned=True)
         left, right = crops[:1], crops[1:]
         s = coherence_scores(left, right, model.cfg.coherence)[0].cpu().numpy()
     order = np.argsort(-s)

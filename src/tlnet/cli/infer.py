@@ -13,6 +13,9 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="result folder")
     p.add_argument("--device", default="auto")
     p.add_argument("--force", action="store_true", help="replace result files already in OUT")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="model.KEY=VALUE",
+                   help="change an inference-only setting of the checkpoint (thresholds, caps, NMS, "
+                        "model.roi_sampling); repeatable")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -21,7 +24,7 @@ def run(args) -> int:
     from ..inference import run_inference
 
     res = run_inference(args.checkpoint, args.data, args.split, args.out, args.device, not args.no_progress,
-                        overwrite=args.force)
+                        overwrite=args.force, overrides=args.overrides)
     print(f"{res['mode']} checkpoint: {res['detections']} detections in {res['frames']} frames, "
           f"{res['seconds_per_frame'] * 1000:.0f} ms/frame -> {args.out}")
     return 0

@@ -27,7 +27,8 @@ def run(args) -> int:
     from ..config import make_config
     from ..training import train
 
-    # on --resume the checkpoint's configuration is used; --set may change train.* settings only
+    # on --resume the checkpoint's configuration is used (this one only supplies --mode, which must match
+    # the checkpoint's); --set may change train.* settings only
     cfg = make_config(args.preset, [] if args.resume else args.overrides, mode=args.mode)
     if not args.resume:
         print("resolved config:\n" + cfg.to_json())

@@ -14,12 +14,12 @@ described in ``docs/evaluation.md`` and :mod:`tlnet.evaluation.kitti`.
 from .files import evaluate_folders, load_folders, write_json
 from .kitti import (
     CLASSES, DEFAULT_THRESHOLDS, DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, NEIGHBOURS,
-    evaluate, evaluate_with_curves, score_thresholds, threshold_key,
+    evaluate, evaluate_with_curves, in_difficulty, score_thresholds, threshold_key,
 )
 from .table import format_table
 
 __all__ = [
     "CLASSES", "DEFAULT_THRESHOLDS", "DIFFICULTIES", "MAX_OCCLUSION", "MAX_TRUNCATION", "MIN_HEIGHT", "NEIGHBOURS",
-    "evaluate", "evaluate_folders", "evaluate_with_curves", "format_table", "load_folders", "score_thresholds",
+    "evaluate", "evaluate_folders", "evaluate_with_curves", "format_table", "in_difficulty", "load_folders", "score_thresholds",
     "threshold_key", "write_json",
 ]

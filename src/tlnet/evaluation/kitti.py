@@ -50,6 +50,15 @@ MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.30, 0.50)
 N_SAMPLE_PTS = 41
 
+
+def in_difficulty(height, occluded, truncated, level) -> np.ndarray:
+    """Whether ground truth counts at a KITTI difficulty (``level`` 0/1/2 or its name):
+    2D box height above MIN_HEIGHT (px), occlusion and truncation at most the level's.
+    Arrays broadcast; returns a bool array."""
+    k = DIFFICULTIES.index(level) if isinstance(level, str) else int(level)
+    return ((np.asarray(occluded) <= MAX_OCCLUSION[k]) & (np.asarray(truncated) <= MAX_TRUNCATION[k])
+            & (np.asarray(height) > MIN_HEIGHT[k]))
+
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 # GT types that are ignored (neither TP nor FN nor FP when detected) for a class.
 NEIGHBOURS = {"car": ("van",), "pedestrian": ("person_sitting",), "cyclist": ()}
@@ -398,8 +407,7 @@ def _labels(gt: _Pool, det: _Pool, cls: str, level: int):
     lc = cls.lower()
     height = gt.box2d[:, 3] - gt.box2d[:, 1]
     # the AVOD/TLNet devkit (and the python port) ignore GT with height <= min
-    passes = ((gt.occluded <= MAX_OCCLUSION[level]) & (gt.truncated <= MAX_TRUNCATION[level])
-              & (height > MIN_HEIGHT[level]))
+    passes = in_difficulty(height, gt.occluded, gt.truncated, level)
     gt_ign = np.where((gt.types == lc) & passes, 0, 1)
     det_h = np.abs(det.box2d[:, 3] - det.box2d[:, 1])
     # small detections of ANY type are "ignored" (not "unused"): the devkit tests the

@@ -176,7 +176,8 @@ class TLNet(nn.Module):
             rois.append(self._rois(boxes, inp.P3, inp.image_size, 1))
         else:
             pool = 1
-        crops = roi_align(fmap, torch.cat(rois), output_size=size * pool, spatial_scale=1.0, sampling_ratio=2,
+        crops = roi_align(fmap, torch.cat(rois), output_size=size * pool, spatial_scale=1.0,
+                          sampling_ratio=self.cfg.roi_sampling,
                           aligned=True)
         if not self.stereo:
             return crops

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import TLNetError
+from ...evaluation.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, atomic_write_text, format_calib, format_plane, write_labels
 from .camera import KITTI_HEIGHT, make_calib
@@ -41,9 +42,9 @@ DONTCARE_MIN_HEIGHT = 18.0  # px at KITTI_HEIGHT rows
 DONTCARE_MIN_VISIBLE = 0.1
 PNG_COMPRESS_LEVEL = 1  # fastest zlib level: images are 30% larger, written 4x faster
 SUBFOLDERS = ("image_2", "image_3", "calib", "label_2", "planes")
-# KITTI difficulty: (2D height must exceed, max occluded, max truncated), the same
-# rule as tlnet.evaluation.kitti (height > 40/25/25 px, as the AVOD/TLNet devkit)
-DIFFICULTY = {"easy": (40.0, 0, 0.15), "moderate": (25.0, 1, 0.30), "hard": (25.0, 2, 0.50)}
+# KITTI difficulty: (2D height must exceed, max occluded, max truncated), the evaluator's
+# rule (height > 40/25/25 px, as the AVOD/TLNet devkit)
+DIFFICULTY = {name: (MIN_HEIGHT[k], MAX_OCCLUSION[k], MAX_TRUNCATION[k]) for k, name in enumerate(DIFFICULTIES)}
 DEPTH_BINS = np.arange(0.0, 90.0, 10.0)
 
 

@@ -1,0 +1,84 @@
+"""Accuracy and cost of inference-only settings on a trained checkpoint.
+
+Usage:
+    python benchmarks/inference_settings.py --checkpoint RUN/final.pt --data ROOT [--split val]
+        [--frames N] --variant "name:model.key=v,model.key=v" [--variant ...]
+
+Every variant (plus ``default``, the checkpoint's own settings) runs over the same
+frames: mean ms/frame of ``model.predict``, the backbone forward timed separately on the
+same inputs (its share is what the rest costs), mean anchors into the RPN, and
+AP_3D / AP_BEV at IoU 0.5 and AP_LOC at 1 m, Car moderate R11. Only keys listed in
+``tlnet.config.INFERENCE_KEYS`` may change, as with ``tlnet infer --set``. Choose settings
+on frames the final evaluation does not use (e.g. another ``tlnet synth --seed``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+import torch
+
+from tlnet.config import apply_inference_overrides, config_from_dict
+from tlnet.data.dataset import KittiDataset
+from tlnet.evaluation import evaluate
+from tlnet.inference import load_model, to_objects
+from tlnet.model.detector import make_input
+
+
+def parse_variant(text: str) -> tuple:
+    name, _, items = text.partition(":")
+    return name, [s for s in items.split(",") if s]
+
+
+def run_variant(model, frames, inputs, overrides, base_cfg) -> dict:
+    cfg = config_from_dict(base_cfg.to_dict())
+    apply_inference_overrides(cfg, overrides)
+    model.cfg = cfg.model
+    dets, total, backbone, anchors = [], [], [], []
+    with torch.inference_mode():
+        model.predict(inputs[0])  # warm-up
+        for frame, inp in zip(frames, inputs):
+            t0 = time.perf_counter()
+            model.backbone(inp.images)
+            t1 = time.perf_counter()
+            out = model.predict(inp)
+            t2 = time.perf_counter()
+            backbone.append(t1 - t0)
+            total.append(t2 - t1)
+            anchors.append(out["num_anchors"])
+            dets.append(to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, cfg.model.classes[0]))
+    ap = evaluate([f.labels for f in frames], dets)["Car"]
+    tot, bb = float(np.mean(total)), float(np.mean(backbone))
+    return {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),
+            "3d": ap["3d"]["0.5"]["R11"]["moderate"], "bev": ap["bev"]["0.5"]["R11"]["moderate"],
+            "loc": ap["loc"]["1.0"]["R11"]["moderate"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--frames", type=int, default=0, help="first N frames of the split (0: all)")
+    ap.add_argument("--variant", action="append", default=[], help='"name:model.key=v,model.key=v"')
+    args = ap.parse_args()
+    model, cfg = load_model(args.checkpoint, "cpu")
+    ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo")
+    n = len(ds) if args.frames <= 0 else min(args.frames, len(ds))
+    frames = [ds[i] for i in range(n)]
+    inputs = [make_input(f, cfg.model) for f in frames]
+    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads; "
+          f"{args.checkpoint} ({cfg.model.mode}), {n} frames of {args.split}")
+    print("| variant | settings | ms/frame | outside backbone | anchors | AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, overrides in [("default", [])] + [parse_variant(v) for v in args.variant]:
+        r = run_variant(model, frames, inputs, overrides, cfg)
+        print(f"| {name} | {' '.join(overrides) or '-'} | {r['ms']:.1f} | {r['outside']:.1f} % | {r['anchors']:.0f} | "
+              f"{r['3d']:.2f} | {r['bev']:.2f} | {r['loc']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
