@@ -4,6 +4,10 @@ Usage:
     python benchmarks/inference_cost.py --data ROOT [--split val] [--frames 20]
         [--checkpoint RUN/final.pt | --preset cpu --mode stereo]
 
+``--breakdown`` also times each step of ``TLNet.predict`` separately (anchors and the
+objectness filter, RPN RoIAlign, RPN head, decoding + NMS, refinement RoIAlign, refinement
+head + decoding + final NMS), to show where the time outside the backbone goes.
+
 With --checkpoint the trained model is timed (its objectness map decides how many
 anchors reach the RPN); without it a freshly initialised model of the preset is timed,
 where max_anchors caps the anchor count (a worst case for the RoI stages).
@@ -21,6 +25,7 @@ import torch
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
+from tlnet.model.anchors import bev_extents, decode_refine, to_axis_aligned
 from tlnet.model.detector import TLNet, make_input
 
 
@@ -33,6 +38,7 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--mode", default="stereo", choices=("mono", "stereo"))
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--breakdown", action="store_true", help="time each step of predict separately")
     args = ap.parse_args()
     if args.checkpoint:
         model, cfg = load_model(args.checkpoint, "cpu")
@@ -62,6 +68,47 @@ def main() -> None:
           f"{len(inputs)} frames, mean anchors into the RPN {np.mean(anchors):.0f}")
     print(f"inference {tot * 1000:.1f} ms/frame, backbone forward {bb * 1000:.1f} ms, "
           f"outside the backbone {100 * (tot - bb) / tot:.1f}%")
+    if args.breakdown:
+        with torch.inference_mode():
+            parts = breakdown(model, inputs)
+        print("| step | ms / frame | share |\n|---|---|---|")
+        whole = sum(parts.values())
+        for name, sec in parts.items():
+            print(f"| {name} | {1000 * sec:.1f} | {100 * sec / whole:.1f} % |")
+
+
+def breakdown(model, inputs) -> dict:
+    """Mean seconds per frame of each step of ``model.predict`` (same order, same calls)."""
+    from torchvision.ops import nms
+
+    cfg = model.cfg
+    names = ("backbone", "objectness + anchor filter", "RPN RoIAlign (+ fusion)", "RPN head",
+             "RPN decoding + NMS + top K", "refinement RoIAlign (+ fusion)", "refinement head + decoding + NMS")
+    acc = dict.fromkeys(names, 0.0)
+    for inp in inputs:
+        t = [time.perf_counter()]
+        pool5, feat = model.backbone(inp.images)
+        t.append(time.perf_counter())
+        prob = torch.softmax(model.objectness(pool5[:1]), 1)[0, 1].numpy()
+        anchors = model.select_anchors(prob, inp)
+        t.append(time.perf_counter())
+        crops = model.roi_features(model.bottleneck(feat), anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn,
+                                   cfg.coherence_pool[0])
+        t.append(time.perf_counter())
+        logits, deltas = model.rpn(crops)
+        t.append(time.perf_counter())
+        props, _ = model.proposals(anchors, logits, deltas)
+        t.append(time.perf_counter())
+        crops = model.roi_features(feat, props, inp, cfg.refine_roi_size, cfg.fusion_refine, cfg.coherence_pool[1])
+        t.append(time.perf_counter())
+        cls, box, ori = model.refine(crops)
+        scores = torch.softmax(cls.float(), 1)[:, 1]
+        boxes = decode_refine(props, torch.cat([box, ori], 1).double().numpy(), cfg.orientation)
+        nms(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou)
+        t.append(time.perf_counter())
+        for name, a, b in zip(names, t[:-1], t[1:]):
+            acc[name] += (b - a) / len(inputs)
+    return acc
 
 
 if __name__ == "__main__":

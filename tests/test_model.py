@@ -300,3 +300,28 @@ def test_perfect_objectness_keeps_an_anchor_for_every_car(scene):
     pool = frame_anchors(model.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth)
     positives = lambda a: (iou_bev_axis_aligned(to_axis_aligned(a), to_axis_aligned(inp.gt_boxes)) >= 0.5).sum(axis=0)
     assert np.all(positives(kept) >= 0.8 * positives(pool)), (positives(kept), positives(pool))
+
+
+def test_nms_topk_equals_full_nms_prefix():
+    """The doubling-prefix NMS keeps exactly the first k boxes of NMS on all boxes,
+    including boxes with tied (saturated) scores, and handles k above the survivors."""
+    from torchvision.ops import nms
+
+    from tlnet.model.detector import nms_topk
+
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        n = int(rng.integers(1, 3000))
+        xy = torch.from_numpy(rng.uniform(0, 60, (n, 2))).float()
+        wh = torch.from_numpy(rng.uniform(1, 6, (n, 2))).float()
+        boxes = torch.cat([xy, xy + wh], 1)
+        scores = torch.from_numpy(rng.random(n)).float()
+        if trial % 2:
+            scores[rng.random(n) < 0.3] = 1.0  # ties
+        order = torch.argsort(scores, descending=True, stable=True)
+        full = order[nms(boxes[order], torch.arange(n, 0, -1, dtype=torch.float32), 0.5)]
+        for k in (1, 7, 256, n + 5):
+            torch.testing.assert_close(nms_topk(boxes, scores, 0.5, k), full[:k])
+    # with distinct scores it is torchvision's NMS itself
+    scores = torch.from_numpy(rng.permutation(n)).float()
+    torch.testing.assert_close(nms_topk(boxes, scores, 0.3, 50), nms(boxes, scores, 0.3)[:50])

@@ -125,6 +125,28 @@ def _sample(pos: np.ndarray, neg: np.ndarray, batch: int, fraction: float, rng) 
     return np.sort(pos_idx), np.sort(neg_idx)
 
 
+def nms_topk(boxes: torch.Tensor, scores: torch.Tensor, iou: float, k: int) -> torch.Tensor:
+    """The first ``k`` boxes greedy NMS keeps, best first: ``nms(boxes, scores, iou)[:k]``.
+
+    Whether greedy NMS keeps a box depends only on the boxes scored above it, so NMS of
+    the best-scoring n boxes keeps the same leading boxes as NMS of all of them. Running it
+    on a prefix that doubles until k boxes survive gives the same result without the
+    quadratic cost of suppressing boxes that would never be reached.
+    Equal scores are taken in index order (torchvision's own sort leaves ties unordered,
+    and saturated scores of exactly 1.0 do occur), so the result is deterministic.
+    boxes: (N, 4) x1, y1, x2, y2; scores: (N,). Returns indices into boxes.
+    """
+    order = torch.argsort(scores, descending=True, stable=True)
+    n = min(len(order), max(4 * k, 64))
+    while True:
+        idx = order[:n]
+        # ranks as scores: torchvision then visits the boxes exactly in `order`
+        keep = nms(boxes[idx], torch.arange(n, 0, -1, dtype=torch.float32), iou)
+        if len(keep) >= k or n == len(order):
+            return idx[keep[:k]]
+        n = min(2 * n, len(order))
+
+
 class TLNet(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -213,8 +235,9 @@ class TLNet(nn.Module):
         aa = decode_rpn(to_axis_aligned(anchors), deltas.detach().double().cpu().numpy())
         # NMS is quadratic: run it on the best rpn_pre_nms boxes only (as Faster R-CNN)
         pre = torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms]
-        keep = nms(torch.from_numpy(bev_extents(aa[pre.numpy()])).float(), scores[pre], cfg.rpn_nms_iou)
-        keep = pre[keep[: cfg.rpn_topk]].numpy()
+        keep = nms_topk(torch.from_numpy(bev_extents(aa[pre.numpy()])).float(), scores[pre], cfg.rpn_nms_iou,
+                        cfg.rpn_topk)
+        keep = pre[keep].numpy()
         return from_axis_aligned(aa[keep]), scores.numpy()[keep]
 
     def objectness_loss(self, logits: torch.Tensor, inp: FrameInput) -> torch.Tensor:
@@ -337,8 +360,8 @@ class TLNet(nn.Module):
         scores = torch.softmax(cls.float(), 1)[:, 1].cpu()
         deltas = torch.cat([box, ori], 1).double().cpu().numpy()
         boxes = decode_refine(props, deltas, cfg.orientation)
-        keep = nms(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou)
-        keep = keep[: cfg.final_topk].numpy()
+        keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
+                        cfg.final_topk).numpy()
         keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
         return {"boxes": boxes[keep], "scores": scores.numpy()[keep].astype(np.float64), "objectness": prob,
                 "num_anchors": len(anchors), "proposals": props}
