@@ -92,14 +92,13 @@ def breakdown(model, inputs) -> dict:
         prob = torch.softmax(model.objectness(pool5[:1]), 1)[0, 1].numpy()
         anchors = model.select_anchors(prob, inp)
         t.append(time.perf_counter())
-        crops = model.roi_features(model.bottleneck(feat), anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn,
-                                   cfg.coherence_pool[0])
+        crops = model.roi_features(model.bottleneck(feat), anchors, inp, "rpn")
         t.append(time.perf_counter())
         logits, deltas = model.rpn(crops)
         t.append(time.perf_counter())
         props, _ = model.proposals(anchors, logits, deltas)
         t.append(time.perf_counter())
-        crops = model.roi_features(feat, props, inp, cfg.refine_roi_size, cfg.fusion_refine, cfg.coherence_pool[1])
+        crops = model.roi_features(feat, props, inp, "refine")
         t.append(time.perf_counter())
         cls, box, ori = model.refine(crops)
         scores = torch.softmax(cls.float(), 1)[:, 1]

@@ -122,10 +122,12 @@ def test_stage_schedule():
 
 # ------------------------------------------------------------------ the network
 
-@pytest.mark.parametrize("mode,fusion", [("mono", "reweight"), ("stereo", "reweight"), ("stereo", "concat"),
-                                         ("stereo", "add")])
-def test_shapes_through_every_stage(scene, mode, fusion):
-    cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}"], mode=mode).model
+@pytest.mark.parametrize("mode,fusion,coherence", [("mono", "reweight", "cosine"), ("stereo", "reweight", "cosine"),
+                                                   ("stereo", "reweight", "official"), ("stereo", "concat", "cosine"),
+                                                   ("stereo", "add", "cosine")])
+def test_shapes_through_every_stage(scene, mode, fusion, coherence):
+    cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}",
+                               f"model.coherence={coherence}"], mode=mode).model
     model = TLNet(cfg)
     ds = KittiDataset(scene, "train", stereo=mode == "stereo")
     inp = make_input(ds[0], cfg)
@@ -275,7 +277,7 @@ def test_roi_sampling_reaches_roialign(scene):
         model = TLNet(cfg)
         lin = xs.expand(1, 1, cfg.image_height, cfg.image_width).contiguous()
         quad = (xs ** 2).expand(1, 1, cfg.image_height, cfg.image_width).contiguous()
-        outs[sr] = [model.roi_features(m, CARS, inp, 3, "add") for m in (lin, quad)]
+        outs[sr] = [model.roi_features(m, CARS, inp, "rpn") for m in (lin, quad)]
     torch.testing.assert_close(outs[1][0], outs[2][0], atol=1e-3, rtol=1e-5)
     assert (outs[2][1] - outs[1][1]).abs().max() > 1e-2
 

@@ -77,7 +77,9 @@ class ModelConfig:
     # -- TLNet stereo fusion
     fusion_rpn: str = "reweight"  # "reweight" | "add" | "concat"
     fusion_refine: str = "reweight"
-    coherence: str = "cosine"  # "cosine" (paper) | "official" (mean-centred, clamped at 0)
+    # "cosine" (paper) | "official" (mean-centred, clamped at 0, and the heads get the mean-centred
+    # maps, unit-norm in the RPN, as the official code; see tlnet.model.coherence)
+    coherence: str = "cosine"
     # (RPN, refinement): s_i is measured on RoI crops this many times finer than the head's
     # 5x5 / 7x7 input, which are then average-pooled (the paper does not say; the official
     # code measures on 16x16 and 32x32 crops). 1: on the head's input itself.

@@ -184,27 +184,31 @@ class TLNet(nn.Module):
         rois = np.concatenate([np.full((len(b2d), 1), float(batch_index)), b2d], axis=1)
         return torch.from_numpy(rois).float().to(self.device)
 
-    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, size: int, fusion: str,
-                     pool: int = 1):
+    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> torch.Tensor:
         """RoIAlign of 3D boxes on the left map (and right map, fused, in stereo).
 
         fmap: (1 or 2, C, H_in, W_in) with the left view at batch index 0 and the right
-        at 1. In stereo the pair is cropped at ``size * pool`` so that the coherence is
-        measured on the finer grid (see :func:`tlnet.model.coherence.fuse`).
+        at 1: the 4-channel bottleneck map for ``stage="rpn"``, the full pyramid map for
+        ``"refine"``; the stage picks the crop size, fusion and coherence grid of the
+        config. In stereo the pair is cropped ``coherence_pool`` times finer so that the
+        coherence is measured on that grid (see :func:`tlnet.model.coherence.fuse`).
         Returns (N, C', size, size).
         """
+        cfg = self.cfg
+        rpn = stage == "rpn"
+        if not rpn and stage != "refine":
+            raise ValueError(f"unknown stage {stage!r} (rpn or refine)")
+        size = cfg.rpn_roi_size if rpn else cfg.refine_roi_size
+        pool = cfg.coherence_pool[0 if rpn else 1] if self.stereo else 1
         rois = [self._rois(boxes, inp.P2, inp.image_size, 0)]
         if self.stereo:
             rois.append(self._rois(boxes, inp.P3, inp.image_size, 1))
-        else:
-            pool = 1
         crops = roi_align(fmap, torch.cat(rois), output_size=size * pool, spatial_scale=1.0,
-                          sampling_ratio=self.cfg.roi_sampling,
-                          aligned=True)
+                          sampling_ratio=cfg.roi_sampling, aligned=True)
         if not self.stereo:
             return crops
         left, right = crops.split(len(boxes))
-        return fuse(left, right, fusion, self.cfg.coherence, pool)
+        return fuse(left, right, cfg.fusion_rpn if rpn else cfg.fusion_refine, cfg.coherence, pool, rpn=rpn)
 
     # ------------------------------------------------------------------ stages
 
@@ -290,8 +294,7 @@ class TLNet(nn.Module):
         rpn_map = self.bottleneck(feat)
         sel = np.concatenate([pos_idx, neg_idx])
         # the loss needs gradients on the sampled anchors only
-        s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, cfg.rpn_roi_size, cfg.fusion_rpn,
-                                                    cfg.coherence_pool[0]))
+        s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, "rpn"))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1
         losses["rpn_cls"] = _balanced_ce(s_logits, labels)
@@ -308,8 +311,7 @@ class TLNet(nn.Module):
         rpn_mode = self.rpn.training
         self.rpn.eval()
         with torch.no_grad():
-            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, cfg.rpn_roi_size, cfg.fusion_rpn,
-                                                    cfg.coherence_pool[0]))
+            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, "rpn"))
         self.rpn.train(rpn_mode)
         props, _ = self.proposals(anchors, logits, deltas)
         if cfg.add_gt_proposals and len(gt):
@@ -326,8 +328,7 @@ class TLNet(nn.Module):
         if len(sel) == 0:
             losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
             return losses
-        cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, cfg.refine_roi_size, cfg.fusion_refine,
-                                                     cfg.coherence_pool[1]))
+        cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, "refine"))
         labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
         labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
         losses["refine_cls"] = _balanced_ce(cls, labels)
@@ -350,13 +351,11 @@ class TLNet(nn.Module):
                  "proposals": np.zeros((0, 7))}
         if len(anchors) == 0:
             return empty
-        logits, deltas = self.rpn(self.roi_features(self.bottleneck(feat), anchors, inp, cfg.rpn_roi_size,
-                                                    cfg.fusion_rpn, cfg.coherence_pool[0]))
+        logits, deltas = self.rpn(self.roi_features(self.bottleneck(feat), anchors, inp, "rpn"))
         props, _ = self.proposals(anchors, logits, deltas)
         if len(props) == 0:
             return empty
-        cls, box, ori = self.refine(self.roi_features(feat, props, inp, cfg.refine_roi_size, cfg.fusion_refine,
-                                                     cfg.coherence_pool[1]))
+        cls, box, ori = self.refine(self.roi_features(feat, props, inp, "refine"))
         scores = torch.softmax(cls.float(), 1)[:, 1].cpu()
         deltas = torch.cat([box, ori], 1).double().cpu().numpy()
         boxes = decode_refine(props, deltas, cfg.orientation)
