@@ -49,18 +49,8 @@ def main() -> None:
     ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo", with_labels=False)
     frames = [ds[i] for i in range(min(args.frames, len(ds)))]
     inputs = [make_input(f, cfg.model) for f in frames]
-    with torch.inference_mode():
-        model.predict(inputs[0])  # warm-up
-        total, backbone, anchors = [], [], []
-        for inp in inputs:
-            t0 = time.perf_counter()
-            model.backbone(inp.images)
-            t1 = time.perf_counter()
-            out = model.predict(inp)
-            t2 = time.perf_counter()
-            backbone.append(t1 - t0)
-            total.append(t2 - t1)
-            anchors.append(out["num_anchors"])
+    total, backbone, outs = time_frames(model, inputs)
+    anchors = [out["num_anchors"] for out in outs]
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
           f"torch {torch.__version__}")
@@ -75,6 +65,23 @@ def main() -> None:
         whole = sum(parts.values())
         for name, sec in parts.items():
             print(f"| {name} | {1000 * sec:.1f} | {100 * sec / whole:.1f} % |")
+
+
+def time_frames(model, inputs) -> tuple:
+    """Per frame: seconds of ``model.predict``, seconds of the backbone forward alone (timed
+    just before on the same input), and predict's output. One warm-up call first."""
+    total, backbone, outs = [], [], []
+    with torch.inference_mode():
+        model.predict(inputs[0])
+        for inp in inputs:
+            t0 = time.perf_counter()
+            model.backbone(inp.images)
+            t1 = time.perf_counter()
+            outs.append(model.predict(inp))
+            t2 = time.perf_counter()
+            backbone.append(t1 - t0)
+            total.append(t2 - t1)
+    return total, backbone, outs
 
 
 def breakdown(model, inputs) -> dict:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import platform
-import time
 
 import numpy as np
 import torch
@@ -26,6 +25,8 @@ from tlnet.data.dataset import KittiDataset
 from tlnet.evaluation import evaluate
 from tlnet.inference import load_model, to_objects
 from tlnet.model.detector import make_input
+
+from inference_cost import time_frames  # benchmarks/ is on sys.path when run as a script
 
 
 def parse_variant(text: str) -> tuple:
@@ -37,19 +38,10 @@ def run_variant(model, frames, inputs, overrides, base_cfg) -> dict:
     cfg = config_from_dict(base_cfg.to_dict())
     apply_inference_overrides(cfg, overrides)
     model.cfg = cfg.model
-    dets, total, backbone, anchors = [], [], [], []
-    with torch.inference_mode():
-        model.predict(inputs[0])  # warm-up
-        for frame, inp in zip(frames, inputs):
-            t0 = time.perf_counter()
-            model.backbone(inp.images)
-            t1 = time.perf_counter()
-            out = model.predict(inp)
-            t2 = time.perf_counter()
-            backbone.append(t1 - t0)
-            total.append(t2 - t1)
-            anchors.append(out["num_anchors"])
-            dets.append(to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, cfg.model.classes[0]))
+    total, backbone, outs = time_frames(model, inputs)
+    anchors = [out["num_anchors"] for out in outs]
+    dets = [to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, cfg.model.classes[0])
+            for frame, out in zip(frames, outs)]
     ap = evaluate([f.labels for f in frames], dets)["Car"]
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
     return {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),
