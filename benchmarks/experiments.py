@@ -6,13 +6,13 @@ same split with ``tlnet eval``'s code, and printed as Markdown tables (R11, as t
     python benchmarks/experiments.py --data data/synth --out runs/exp \
         --rows mono,stereo,add,concat [--preset cpu] [--set key=value ...]
 
-Rows: ``mono`` (baseline), ``stereo`` (TLNet, coherence reweighting), ``add`` and
-``concat`` (stereo with plain addition / concatenation in both stages), ``stereo_s28``
-(reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``),
-``stereo_official`` (the official code's mean-centred, clamped coherence, with the
-mean-centred maps it feeds its heads) and ``mono_long``
-(mono with the 7,200 iterations its 30-minute budget holds; the other rows run 5,400) and
-``stereo_seed1`` (``stereo`` with seed 1, to see the seed-to-seed spread). A row whose
+Rows: ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` and
+``concat`` (stereo with plain addition / concatenation in both stages); ``stereo_s28``
+(reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``);
+``stereo_official`` (the official code's mean-centred, clamped coherence, reweighting the
+mean-centred maps it feeds its heads); ``mono_long`` (mono with the 7,200 iterations its
+30-minute budget holds; the other rows run 5,400); ``stereo_seed1`` (``stereo`` with
+seed 1, to see the seed-to-seed spread). A row whose
 ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
 after an interruption (training itself resumes with ``tlnet train --resume``).
 """
@@ -38,7 +38,7 @@ ROWS = {  # the extra tlnet train arguments of each row
     "stereo_s28": ["--mode", "stereo", "--set", "model.coherence_pool=1,4"],
     # TLNet with the official code's coherence (mean-centred per channel, clamped at 0) and the
     # mean-centred (RPN: unit-norm) maps it feeds its heads
-    "stereo_official": ["--mode", "stereo", "--set", "model.coherence=official"],
+    "stereo_official": ["--mode", "stereo", "--set", "model.coherence=official", "--set", "model.fused_maps=official"],
     # mono at equal *time* rather than equal iterations: a mono step costs less, so its
     # 30-minute budget holds 7,200 iterations (4.23 it/s even with another run on the other core)
     "mono_long": ["--mode", "mono", "--set", "train.stage_iters=650,1350,4550,650"],

@@ -50,24 +50,33 @@ def test_official_variant_is_clamped_correlation():
     assert torch.isclose(coherence_scores(a, -a)[0, 0], torch.tensor(-1.0))  # paper cosine keeps the sign
 
 
-def test_official_variant_feeds_mean_centred_maps():
+def test_official_maps_are_mean_centred_and_unit_norm_in_the_rpn():
     """Hand case: the maps [1 2; 3 4] (mean 2.5) and [1 2; 3 4] + 5 correlate perfectly
-    (s = 1); the official refinement fuses the mean-centred maps [-1.5 -0.5; 0.5 1.5]
-    of both views, the official RPN the same maps scaled to unit norm (norm sqrt 5)."""
+    (s = 1); official refinement maps are the mean-centred [-1.5 -0.5; 0.5 1.5] of both
+    views, official RPN maps the same scaled to unit norm (norm sqrt 5)."""
     a = torch.tensor([1.0, 2.0, 3.0, 4.0]).view(1, 1, 2, 2)
     centred = torch.tensor([-1.5, -0.5, 0.5, 1.5]).view(1, 1, 2, 2)
-    torch.testing.assert_close(fuse(a, a + 5, "reweight", "official"), 2 * centred)
-    torch.testing.assert_close(fuse(a, a + 5, "reweight", "official", rpn=True), 2 * centred / 5 ** 0.5)
+    off = dict(variant="official", maps="official")
+    torch.testing.assert_close(fuse(a, a + 5, "reweight", **off), 2 * centred)
+    torch.testing.assert_close(fuse(a, a + 5, "reweight", **off, rpn=True), 2 * centred / 5 ** 0.5)
     # anti-correlated views score 0: the channel is switched off
-    assert torch.count_nonzero(fuse(a, -a, "reweight", "official")) == 0
-    # the paper's variant keeps the raw features; addition ignores the variant
-    torch.testing.assert_close(fuse(a, a, "reweight", "cosine", rpn=True), 2 * a)
-    torch.testing.assert_close(fuse(a, a + 5, "add", "official"), 2 * a + 5)
-    # on fine crops the centring happens before the pooling (the official crop -> resize order)
+    assert torch.count_nonzero(fuse(a, -a, "reweight", **off)) == 0
+    # raw maps (paper) are kept by default, whatever the score; addition ignores both
+    torch.testing.assert_close(fuse(a, a + 5, "reweight", "official", rpn=True), 2 * a + 5)
+    torch.testing.assert_close(fuse(a, a + 5, "add", **off), 2 * a + 5)
+    # on fine crops the RPN normalises before pooling (the official crop -> normalise -> resize)
     x, y = torch.rand(3, 2, 8, 8), torch.rand(3, 2, 8, 8)
-    out = fuse(x, y, "reweight", "official", pool=4)
-    assert out.shape == (3, 2, 2, 2)
-    torch.testing.assert_close(out.mean(dim=(2, 3)), torch.zeros(3, 2), atol=1e-6, rtol=0)
+    s = coherence_scores(x, y, "official")[:, :, None, None]
+
+    def unit(t):
+        t = t - t.mean(dim=(2, 3), keepdim=True)
+        return t / (t.flatten(2).norm(dim=2)[:, :, None, None] + 1e-7)
+
+    want = s * torch.nn.functional.avg_pool2d(unit(x) + unit(y), 4)
+    torch.testing.assert_close(fuse(x, y, "reweight", **off, pool=4, rpn=True), want)
+    # (normalising after pooling would differ: the pooled maps do not have unit norm)
+    assert not torch.allclose(want, s * (unit(torch.nn.functional.avg_pool2d(x, 4))
+                                         + unit(torch.nn.functional.avg_pool2d(y, 4))), atol=1e-3)
 
 
 def test_fusions_are_symmetric_and_shaped():

@@ -36,6 +36,7 @@ def test_checkpoints_without_newer_keys_keep_the_behaviour_they_were_trained_wit
 
     cfg = config_from_dict({"model": {"mode": "stereo"}, "train": {}})
     assert cfg.model.coherence_pool == (1, 1) and cfg.train.flip == 0.0 and cfg.model.roi_sampling == 2
+    assert cfg.model.fused_maps == "raw"
     assert config_from_dict(make_config("paper").to_dict()).model.coherence_pool == (3, 4)
 
 
@@ -44,3 +45,7 @@ def test_bad_flip_probability_and_coherence_pool_are_rejected():
         make_config("cpu", ["train.flip=1.5"])
     with pytest.raises(TLNetError, match="coherence_pool"):
         make_config("cpu", ["model.coherence_pool=0,4"])
+    for bad, key in (("model.rpn_topk=0", "rpn_topk"), ("model.final_nms_iou=1.5", "final_nms_iou"),
+                     ("model.score_threshold=-1", "score_threshold"), ("model.fused_maps=centred", "fused_maps")):
+        with pytest.raises(TLNetError, match=key):
+            make_config("cpu", [bad])

@@ -122,12 +122,12 @@ def test_stage_schedule():
 
 # ------------------------------------------------------------------ the network
 
-@pytest.mark.parametrize("mode,fusion,coherence", [("mono", "reweight", "cosine"), ("stereo", "reweight", "cosine"),
-                                                   ("stereo", "reweight", "official"), ("stereo", "concat", "cosine"),
-                                                   ("stereo", "add", "cosine")])
-def test_shapes_through_every_stage(scene, mode, fusion, coherence):
-    cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}",
-                               f"model.coherence={coherence}"], mode=mode).model
+@pytest.mark.parametrize("mode,fusion,official", [("mono", "reweight", False), ("stereo", "reweight", False),
+                                                  ("stereo", "reweight", True), ("stereo", "concat", False),
+                                                  ("stereo", "add", False)])
+def test_shapes_through_every_stage(scene, mode, fusion, official):
+    extra = ["model.coherence=official", "model.fused_maps=official"] if official else []
+    cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}"] + extra, mode=mode).model
     model = TLNet(cfg)
     ds = KittiDataset(scene, "train", stereo=mode == "stereo")
     inp = make_input(ds[0], cfg)
@@ -282,6 +282,20 @@ def test_roi_sampling_reaches_roialign(scene):
     assert (outs[2][1] - outs[1][1]).abs().max() > 1e-2
 
 
+def test_official_maps_are_unit_norm_in_the_rpn_only(scene):
+    """roi_features tells fuse which stage it serves: scaling the feature map leaves the
+    official RPN features unchanged (unit norm) and scales the refinement ones."""
+    cfg = make_config("tiny", ["model.coherence=official", "model.fused_maps=official"], mode="stereo").model
+    model = TLNet(cfg)
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
+    fmap = torch.rand(2, 4, cfg.image_height, cfg.image_width)
+    rpn = [model.roi_features(fmap * k, CARS, inp, "rpn") for k in (1.0, 10.0)]
+    ref = [model.roi_features(fmap * k, CARS, inp, "refine") for k in (1.0, 10.0)]
+    torch.testing.assert_close(rpn[0], rpn[1], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(ref[1], 10 * ref[0], atol=1e-4, rtol=1e-4)
+    assert rpn[0].abs().sum() > 0
+
+
 def test_perfect_objectness_keeps_an_anchor_for_every_car(scene):
     """With the ground-truth objectness map as prediction, the anchors that survive the
     filter and the max_anchors cap still contain a positive (BEV IoU >= 0.5) for each car."""
@@ -324,6 +338,17 @@ def test_nms_topk_equals_full_nms_prefix():
         full = order[nms(boxes[order], torch.arange(n, 0, -1, dtype=torch.float32), 0.5)]
         for k in (1, 7, 256, n + 5):
             torch.testing.assert_close(nms_topk(boxes, scores, 0.5, k), full[:k])
+    # heavy overlap: few survivors, so the prefix has to double several times
+    for k in (17, 40):  # about 18 boxes survive of 2000; k = 40 asks for more than there are
+        xy = torch.from_numpy(rng.uniform(0, 30, (2000, 2))).float()
+        boxes = torch.cat([xy, xy + 8.0], 1)
+        scores = torch.from_numpy(rng.random(2000)).float()
+        order = torch.argsort(scores, descending=True, stable=True)
+        full = order[nms(boxes[order], torch.arange(2000, 0, -1, dtype=torch.float32), 0.1)]
+        first = order[: max(4 * k, 64)]
+        assert len(nms(boxes[first], scores[first], 0.1)) < k  # the first prefix is not enough
+        torch.testing.assert_close(nms_topk(boxes, scores, 0.1, k), full[:k])
+    assert len(nms_topk(boxes[:0], scores[:0], 0.5, 10)) == 0 and len(nms_topk(boxes, scores, 0.5, 0)) == 0
     # with distinct scores it is torchvision's NMS itself
-    scores = torch.from_numpy(rng.permutation(n)).float()
+    scores = torch.from_numpy(rng.permutation(len(boxes))).float()
     torch.testing.assert_close(nms_topk(boxes, scores, 0.3, 50), nms(boxes, scores, 0.3)[:50])

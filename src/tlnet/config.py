@@ -77,9 +77,10 @@ class ModelConfig:
     # -- TLNet stereo fusion
     fusion_rpn: str = "reweight"  # "reweight" | "add" | "concat"
     fusion_refine: str = "reweight"
-    # "cosine" (paper) | "official" (mean-centred, clamped at 0, and the heads get the mean-centred
-    # maps, unit-norm in the RPN, as the official code; see tlnet.model.coherence)
-    coherence: str = "cosine"
+    coherence: str = "cosine"  # s_i: "cosine" (paper) | "official" (mean-centred, clamped at 0)
+    # what reweighting scales by s_i: "raw" RoI features (paper) | "official": the mean-centred
+    # maps (unit-norm in the RPN) the official code feeds its heads (tlnet.model.coherence)
+    fused_maps: str = "raw"
     # (RPN, refinement): s_i is measured on RoI crops this many times finer than the head's
     # 5x5 / 7x7 input, which are then average-pooled (the paper does not say; the official
     # code measures on 16x16 and 32x32 crops). 1: on the head's input itself.
@@ -253,14 +254,21 @@ def validate(cfg: Config) -> None:
         "model.fusion_rpn": (m.fusion_rpn, ("reweight", "add", "concat")),
         "model.fusion_refine": (m.fusion_refine, ("reweight", "add", "concat")),
         "model.coherence": (m.coherence, ("cosine", "official")),
+        "model.fused_maps": (m.fused_maps, ("raw", "official")),
     }
     for key, (val, allowed) in choices.items():
         if val not in allowed:
             raise TLNetError(f"{key} must be one of {', '.join(allowed)}, got '{val}'")
     if len(m.coherence_pool) != 2 or min(m.coherence_pool) < 1:
         raise TLNetError(f"model.coherence_pool needs 2 entries >= 1 (RPN, refinement), got {m.coherence_pool}")
-    if m.roi_sampling < 1:
-        raise TLNetError(f"model.roi_sampling must be >= 1, got {m.roi_sampling}")
+    for key in ("roi_sampling", "max_anchors", "rpn_pre_nms", "rpn_topk", "final_topk"):
+        if getattr(m, key) < 1:
+            raise TLNetError(f"model.{key} must be >= 1, got {getattr(m, key)}")
+    for key in ("rpn_nms_iou", "final_nms_iou", "objectness_threshold", "objectness_fallback"):
+        if not 0.0 <= getattr(m, key) <= 1.0:
+            raise TLNetError(f"model.{key} must lie in [0, 1], got {getattr(m, key)}")
+    if m.score_threshold < 0:
+        raise TLNetError(f"model.score_threshold must be >= 0, got {m.score_threshold}")
     if not 0.0 <= cfg.train.flip <= 1.0:
         raise TLNetError(f"train.flip is a probability in [0, 1], got {cfg.train.flip}")
     if len(m.widths) != 5 or len(m.convs_per_block) != 5:
@@ -273,7 +281,7 @@ def validate(cfg: Config) -> None:
 
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
 # trained with this value (not with today's default).
-LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2}, "train": {"flip": 0.0}}
+LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw"}, "train": {"flip": 0.0}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
@@ -281,13 +289,21 @@ INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", 
                   "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold")
 
 
-def apply_inference_overrides(cfg: Config, overrides) -> None:
-    """Apply ``model.KEY=value`` overrides of :data:`INFERENCE_KEYS` to a checkpoint's config."""
+def check_inference_overrides(overrides) -> None:
+    """Refuse any override that is not ``model.KEY=value`` of :data:`INFERENCE_KEYS`."""
     for item in overrides:
         key = item.split("=", 1)[0].strip()
         if key not in {f"model.{k}" for k in INFERENCE_KEYS}:
-            raise TLNetError(f"'{key}' cannot change at inference (a trained model's keys: "
-                             f"{', '.join('model.' + k for k in INFERENCE_KEYS)})")
+            raise TLNetError(f"'{key}' cannot change at inference; only these settings can: "
+                             f"{', '.join('model.' + k for k in INFERENCE_KEYS)}")
+
+
+def apply_inference_overrides(cfg: Config, overrides) -> None:
+    """Apply ``model.KEY=value`` overrides of :data:`INFERENCE_KEYS` to a checkpoint's config."""
+    check_inference_overrides(overrides)
+    if not overrides:
+        return  # a checkpoint's own config is taken as it was saved
+    for item in overrides:
         apply_override(cfg, item)
     validate(cfg)
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import apply_inference_overrides, config_from_dict
+from .config import apply_inference_overrides, check_inference_overrides, config_from_dict
 from .data.dataset import KittiDataset
 from .data.kitti import Objects, write_labels
 from .errors import TLNetError
@@ -30,6 +30,7 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
     """
     from .training import load_checkpoint_file, resolve_device
 
+    check_inference_overrides(overrides)  # before the (slow) load
     state = load_checkpoint_file(checkpoint)
     cfg = config_from_dict(state["config"])
     apply_inference_overrides(cfg, overrides)

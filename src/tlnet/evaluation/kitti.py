@@ -55,6 +55,8 @@ def in_difficulty(height, occluded, truncated, level) -> np.ndarray:
     """Whether ground truth counts at a KITTI difficulty (``level`` 0/1/2 or its name):
     2D box height above MIN_HEIGHT (px), occlusion and truncation at most the level's.
     Arrays broadcast; returns a bool array."""
+    if isinstance(level, str) and level not in DIFFICULTIES:
+        raise ValueError(f"unknown difficulty {level!r} (valid: {', '.join(DIFFICULTIES)})")
     k = DIFFICULTIES.index(level) if isinstance(level, str) else int(level)
     return ((np.asarray(occluded) <= MAX_OCCLUSION[k]) & (np.asarray(truncated) <= MAX_TRUNCATION[k])
             & (np.asarray(height) > MIN_HEIGHT[k]))

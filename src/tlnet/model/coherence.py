@@ -13,12 +13,14 @@ Conventions:
 
 * A channel that is all zero in either view carries no evidence of agreement, so its
   score is defined as 0 (the fused channel is then 0 too).
-* ``variant="official"`` reproduces the official code: each channel is mean-centred
-  over the RoI before the cosine (a Pearson correlation) and the score is clamped at 0;
-  with reweighting the heads then receive those mean-centred maps (in the RPN also
-  scaled to unit L2 norm per channel) times s_i, as the official graph feeds them, not
-  the raw features. Its mean of the two views instead of their sum is a constant factor
-  of 2 and is not copied.
+* ``variant="official"`` scores as the official code: each channel is mean-centred over
+  the RoI before the cosine (a Pearson correlation) and the score is clamped at 0. (Its
+  refinement stage adds the epsilon to every element before the norm; that quirk is not
+  copied.)
+* ``maps="official"`` (with reweighting) scales what the official graph feeds its heads
+  instead of the raw features: the mean-centred maps, in the RPN also divided by their
+  L2 norm per channel. Its mean of the two views instead of their sum is a constant
+  factor of 2 and is not copied.
 """
 
 from __future__ import annotations
@@ -62,11 +64,12 @@ def _official_maps(x: torch.Tensor, unit_norm: bool, eps: float = 1e-7) -> torch
 
 
 def fuse(left: torch.Tensor, right: torch.Tensor, method: str = "reweight", variant: str = "cosine",
-         pool: int = 1, rpn: bool = False):
+         pool: int = 1, maps: str = "raw", rpn: bool = False):
     """Fuse RoI pairs (K, C, H, W): "reweight" (TLNet), "add", or "concat" (-> 2C channels).
 
-    ``rpn`` only matters for reweighting with ``variant="official"``: the official RPN
-    passes unit-norm maps to its head, its refinement stage mean-centred ones.
+    ``maps`` ("raw" | "official") and ``rpn`` only matter for reweighting: with
+    ``maps="official"`` the official RPN's unit-norm maps (``rpn``) or its refinement
+    stage's mean-centred ones are reweighted instead of the raw features.
 
     ``pool > 1``: the crops are ``pool`` times finer than the head's input; the coherence
     is measured on the fine crops (the official code crops 16x16 / 32x32 for the 5x5 / 7x7
@@ -75,7 +78,9 @@ def fuse(left: torch.Tensor, right: torch.Tensor, method: str = "reweight", vari
     Returns (K, C or 2C, H / pool, W / pool).
     """
     s = coherence_scores(left, right, variant)[:, :, None, None] if method == "reweight" else None
-    if s is not None and variant == "official":
+    if maps not in ("raw", "official"):
+        raise ValueError(f"unknown fused maps {maps!r} (raw or official)")
+    if s is not None and maps == "official":
         left, right = _official_maps(left, rpn), _official_maps(right, rpn)
     if pool > 1:
         left, right = F.avg_pool2d(left, pool), F.avg_pool2d(right, pool)

@@ -137,11 +137,13 @@ def nms_topk(boxes: torch.Tensor, scores: torch.Tensor, iou: float, k: int) -> t
     boxes: (N, 4) x1, y1, x2, y2; scores: (N,). Returns indices into boxes.
     """
     order = torch.argsort(scores, descending=True, stable=True)
+    if k <= 0 or len(order) == 0:
+        return order[:0]
     n = min(len(order), max(4 * k, 64))
     while True:
         idx = order[:n]
         # ranks as scores: torchvision then visits the boxes exactly in `order`
-        keep = nms(boxes[idx], torch.arange(n, 0, -1, dtype=torch.float32), iou)
+        keep = nms(boxes[idx], torch.arange(n, 0, -1, dtype=boxes.dtype, device=boxes.device), iou)
         if len(keep) >= k or n == len(order):
             return idx[keep[:k]]
         n = min(2 * n, len(order))
@@ -208,7 +210,8 @@ class TLNet(nn.Module):
         if not self.stereo:
             return crops
         left, right = crops.split(len(boxes))
-        return fuse(left, right, cfg.fusion_rpn if rpn else cfg.fusion_refine, cfg.coherence, pool, rpn=rpn)
+        return fuse(left, right, cfg.fusion_rpn if rpn else cfg.fusion_refine, cfg.coherence, pool, cfg.fused_maps,
+                    rpn=rpn)
 
     # ------------------------------------------------------------------ stages
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import TLNetError
-from ...evaluation.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
+from ...evaluation.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, in_difficulty
 from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, atomic_write_text, format_calib, format_plane, write_labels
 from .camera import KITTI_HEIGHT, make_calib
@@ -191,7 +191,7 @@ def _work(job):
 
 def difficulty_of(height, occluded, truncated) -> list:
     """Names of the KITTI difficulties (nested) an object with these values counts in."""
-    return [name for name, (h, o, t) in DIFFICULTY.items() if height > h and occluded <= o and truncated <= t]
+    return [name for name in DIFFICULTY if in_difficulty(height, occluded, truncated, name)]
 
 
 def summarise(per_frame: list, width: int, height: int, seed: int, n_train: int) -> dict:
