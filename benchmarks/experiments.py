@@ -11,7 +11,8 @@ Rows: ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` an
 (reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``);
 ``stereo_official`` (the official code's mean-centred, clamped coherence, reweighting the
 mean-centred maps it feeds its heads); ``mono_long`` (mono with the 7,200 iterations its
-30-minute budget holds; the other rows run 5,400); ``stereo_seed1`` (``stereo`` with
+30-minute budget holds beside another run; the other rows run 5,400); ``mono_12k`` (mono
+alone on both cores, 12,000 iterations in its 30 minutes); ``stereo_seed1`` (``stereo`` with
 seed 1, to see the seed-to-seed spread). A row whose
 ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
 after an interruption (training itself resumes with ``tlnet train --resume``).
@@ -42,6 +43,8 @@ ROWS = {  # the extra tlnet train arguments of each row
     # mono at equal *time* rather than equal iterations: a mono step costs less, so its
     # 30-minute budget holds 7,200 iterations (4.23 it/s even with another run on the other core)
     "mono_long": ["--mode", "mono", "--set", "train.stage_iters=650,1350,4550,650"],
+    # mono alone on both cores: 12,000 iterations project to 25.6 min (benchmarks/train_speed.py)
+    "mono_12k": ["--mode", "mono", "--set", "train.stage_iters=1100,2200,7600,1100"],
     # the same TLNet row with another seed: how far one seed's AP can move
     "stereo_seed1": ["--mode", "stereo", "--set", "train.seed=1"],
 }
