@@ -122,11 +122,14 @@ def test_stage_schedule():
 
 # ------------------------------------------------------------------ the network
 
-@pytest.mark.parametrize("mode,fusion,official", [("mono", "reweight", False), ("stereo", "reweight", False),
-                                                  ("stereo", "reweight", True), ("stereo", "concat", False),
-                                                  ("stereo", "add", False)])
-def test_shapes_through_every_stage(scene, mode, fusion, official):
-    extra = ["model.coherence=official", "model.fused_maps=official"] if official else []
+OFFICIAL = ["model.coherence=official", "model.fused_maps=official"]
+
+
+@pytest.mark.parametrize("mode,fusion,extra", [("mono", "reweight", []), ("stereo", "reweight", []),
+                                              ("stereo", "reweight", OFFICIAL),
+                                              ("stereo", "reweight", ["model.coherence_pool=2,3"]),
+                                              ("stereo", "concat", []), ("stereo", "add", [])])
+def test_shapes_through_every_stage(scene, mode, fusion, extra):
     cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}"] + extra, mode=mode).model
     model = TLNet(cfg)
     ds = KittiDataset(scene, "train", stereo=mode == "stereo")
