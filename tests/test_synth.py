@@ -275,3 +275,78 @@ def test_half_outside_image_is_truncated_half():
     assert fr.labels.truncated[0] == pytest.approx(0.5, abs=0.03)
     assert fr.labels.box2d[0, 0] == 0.0
     assert fr.labels.occluded[0] == 0  # truncation is not occlusion
+
+
+# --------------------------------------------------------------------- bent roads
+
+def test_bent_road_surface_is_hand_computable():
+    scene = _scene([], np.zeros((0, 7)))
+    scene.road_break, scene.road_grade = 20.0, 0.05
+    # flat (plane y = 1.65) up to the break, then rising 5 cm per metre
+    assert scene.ground_y(3.0, 15.0) == pytest.approx(1.65)
+    assert scene.ground_y(-2.0, 30.0) == pytest.approx(1.65 - 0.05 * 10)
+    assert scene.ground_y(0.0, 20.0) == pytest.approx(1.65)
+    # the far plane meets the near one on the break line
+    assert plane_y(scene.far_plane, 5.0, 20.0) == pytest.approx(plane_y(scene.plane, 5.0, 20.0))
+    flat = _scene([], np.zeros((0, 7)))
+    assert np.array_equal(flat.far_plane, flat.plane) and flat.ground_y(0.0, 50.0) == pytest.approx(1.65)
+
+
+@pytest.mark.parametrize("grade", [0.05, -0.05])
+def test_bent_road_depth_matches_two_plane_intersection(grade):
+    import dataclasses
+
+    from tlnet.data.synth.camera import camera_center, pixel_rays
+
+    bg = dataclasses.replace(_scene([], np.zeros((0, 7))).background, walls=[], far_z=400.0)
+    scene = _scene([], np.zeros((0, 7)), background=bg)
+    scene.road_break, scene.road_grade = 15.0, grade
+    fr = render_scene(scene, W, H)
+    C = camera_center(fr.P2)
+    d = pixel_rays(fr.P2, W, H)  # (H, W, 3), d_z = 1
+
+    def hit_z(plane):
+        n, off = np.asarray(plane[:3]), float(plane[3])
+        nd = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(nd < -1e-9, -(C @ n + off) / nd, np.inf)
+        return C[2] + t  # z of the hit (d_z = 1)
+
+    z1, z2 = hit_z(scene.plane), hit_z(scene.far_plane)
+    expect = np.where(z1 <= 15.0, z1, np.where(z2 > 15.0, z2, np.inf))
+    road = np.isfinite(expect) & (expect < 300.0)  # nearer than the backdrop
+    assert (road & (expect > 15.0)).sum() > 50 and (road & (expect <= 15.0)).sum() > 50
+    assert np.allclose(fr.left.depth[road], expect[road], rtol=1e-3)
+    # uphill, road shows above the flat road's horizon; downhill, the crest hides road
+    # that a flat road would show
+    flat_road = np.isfinite(z1) & (z1 < 300.0)
+    if grade > 0:
+        assert (road & ~flat_road).sum() > 0
+    else:
+        assert (flat_road & ~road).sum() > 0
+
+
+def test_sampled_bent_roads_carry_their_objects():
+    flat = render_frame(4, seed=13, width=W, height=H)
+    assert not np.isfinite(flat.scene.road_break) and flat.scene.road_grade == 0.0
+    # road_grade=0 draws nothing: the default dataset is unchanged
+    same = render_frame(4, seed=13, width=W, height=H, road_grade=0.0)
+    assert np.array_equal(flat.left.image, same.left.image)
+    grades = []
+    for index in range(6):
+        fr = render_frame(index, seed=13, width=W, height=H, road_grade=0.03)
+        s = fr.scene
+        assert 8.0 <= s.road_break <= 35.0 and abs(s.road_grade) <= 2.5 * 0.03
+        grades.append(s.road_grade)
+        if len(s.boxes):
+            # every object stands on the bent road, not on the planes file's plane
+            assert np.allclose(s.boxes[:, 1], s.ground_y(s.boxes[:, 0], s.boxes[:, 2]))
+    assert len(set(grades)) == 6
+
+
+def test_road_grade_is_checked_and_recorded(tmp_path):
+    with pytest.raises(TLNetError, match="road-grade"):
+        generate_dataset(tmp_path / "bad", 1, width=64, height=32, progress=False, road_grade=-0.1)
+    stats = generate_dataset(tmp_path / "hills", 1, width=64, height=32, workers=1, progress=False,
+                             contact_sheet=False, road_grade=0.02)
+    assert stats["road_grade"] == 0.02

@@ -17,6 +17,10 @@ def register(sub) -> None:
                    help="fraction of frames (the last ones) in val.txt (default 0.5)")
     p.add_argument("--width", type=int, default=1242, help="image width (default 1242, KITTI)")
     p.add_argument("--height", type=int, default=375, help="image height (default 375, KITTI)")
+    p.add_argument("--road-grade", type=float, default=0.0,
+                   help="std of the grade change where the road bends ahead (rise per metre, e.g. 0.03): the "
+                        "planes file stays the near road, as KITTI's, so ground contact no longer gives exact depth; "
+                        "default 0: flat roads")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a non-empty --out (removes only files this command writes)")
@@ -29,7 +33,7 @@ def run(args) -> int:
 
     stats = generate_dataset(args.out, args.frames, seed=args.seed, val_fraction=args.val_fraction,
                              width=args.width, height=args.height, workers=args.workers, force=args.force,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, road_grade=args.road_grade)
     print(format_stats(stats))
     print(f"wrote {args.out} (stats.json, contact_sheet.png)")
     return 0

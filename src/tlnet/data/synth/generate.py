@@ -143,10 +143,11 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), int(index)])
 
 
-def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375) -> SynthFrame:
+def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375,
+                 road_grade: float = 0.0) -> SynthFrame:
     """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes)."""
     calib = make_calib(width, height)
-    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height)
+    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade)
     return render_scene(scene, width, height, calib)
 
 
@@ -183,8 +184,8 @@ def _label_summary(labels: Objects) -> list:
 
 
 def _work(job):
-    root, index, seed, width, height = job
-    frame = render_frame(index, seed, width, height)
+    root, index, seed, width, height, road_grade = job
+    frame = render_frame(index, seed, width, height, road_grade)
     write_frame(root, f"{index:06d}", frame)
     return index, _label_summary(frame.labels)
 
@@ -245,7 +246,7 @@ def _prepare_out(out: Path, force: bool) -> None:
 
 def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5, width: int = 1242,
                      height: int = 375, workers: int | None = None, force: bool = False,
-                     progress: bool = True, contact_sheet: bool = True) -> dict:
+                     progress: bool = True, contact_sheet: bool = True, road_grade: float = 0.0) -> dict:
     """Write a synthetic stereo dataset in the KITTI object layout.
 
     Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
@@ -257,6 +258,8 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     Args:
         workers: processes (default ``os.cpu_count()``); 1 renders in this process.
         force: overwrite a non-empty ``out`` (only this generator's files are removed).
+        road_grade: std of the grade change where the road bends (rise per metre,
+            e.g. 0.03); 0 keeps every road flat (see :func:`sample_scene`).
 
     Returns:
         The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
@@ -273,10 +276,12 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     workers = os.cpu_count() or 1 if workers is None else int(workers)
     if workers < 1:
         raise TLNetError(f"--workers must be at least 1, got {workers}")
+    if not 0.0 <= float(road_grade) <= 0.2:
+        raise TLNetError(f"--road-grade must be in [0, 0.2] (rise per metre), got {road_grade}")
     out = Path(out)
     _prepare_out(out, force)
     frames = int(frames)
-    jobs = [(str(out), i, int(seed), int(width), int(height)) for i in range(frames)]
+    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade)) for i in range(frames)]
     per_frame: list = [None] * frames
     start = time.perf_counter()
     bar = None
@@ -310,6 +315,7 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     atomic_write_text(out / "ImageSets" / "val.txt", "".join(i + "\n" for i in ids[n_train:]))
     atomic_write_text(out / "ImageSets" / "trainval.txt", "".join(i + "\n" for i in ids))
     stats = summarise(per_frame, width, height, int(seed), n_train)
+    stats["road_grade"] = float(road_grade)
     atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
     if contact_sheet:
         # show busy frames: the first four with at least two labelled cars
@@ -386,7 +392,8 @@ def make_contact_sheet(root, frame_ids, path, scale: float = 0.5) -> None:
 def format_stats(stats: dict) -> str:
     """Human-readable summary lines of :func:`generate_dataset`'s result."""
     lines = [f"frames: {stats['frames']} (train {stats['train']}, val {stats['val']}), "
-             f"{stats['width']}x{stats['height']}, seed {stats['seed']}"]
+             f"{stats['width']}x{stats['height']}, seed {stats['seed']}"
+             + (f", road grade sigma {stats['road_grade']}" if stats.get("road_grade") else "")]
     if "seconds" in stats:
         lines[0] += f", {stats['seconds']:.1f} s ({stats['frames_per_second']:.2f} frames/s)"
     lines.append("objects: " + (", ".join(f"{k} {v}" for k, v in stats["objects"].items()) or "none"))

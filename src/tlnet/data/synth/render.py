@@ -162,6 +162,19 @@ def _render_background(scene: Scene, C, d, height, width):
     nd = a * dx + b * dy + c * dz
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(nd < -1e-6, np.float32(-cam_h) / nd, np.float32(np.inf)).astype(np.float32)
+    if np.isfinite(scene.road_break) and scene.road_grade != 0.0:
+        # a bent road: the near plane's hit counts up to the break, the far plane's beyond
+        # it (the camera is before the break, so the first crossing is the one seen)
+        a2, b2, c2, d2 = (float(v) for v in scene.far_plane)
+        nd2 = a2 * dx + b2 * dy + c2 * dz
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t2 = np.where(nd2 < -1e-6, np.float32(-(a2 * cx_ + b2 * cy_ + c2 * cz_ + d2)) / nd2,
+                          np.float32(np.inf)).astype(np.float32)
+        zb = np.float32(scene.road_break)
+        beyond = ~(cz_ + t * dz <= zb)  # also where the near plane is never hit
+        far_ok = beyond & (cz_ + t2 * dz > zb)
+        t = np.where(beyond, np.where(far_ok, t2, np.float32(np.inf)), t).astype(np.float32)
+        nd = np.where(beyond, nd2, nd).astype(np.float32)  # texel footprint below
     which = np.zeros(n_pix, dtype=np.int8)
     which[~np.isfinite(t)] = -1
     for k, wall in enumerate(bg.walls, start=1):

@@ -84,6 +84,12 @@ class Scene:
         noise_sigma: sensor noise std (grey levels of 255).
         gains: (2,) exposure gains of the left and right cameras.
         seed: entropy for the sensor noise (a tuple of ints).
+        road_break, road_grade: the road is ``plane`` up to depth ``road_break``
+            (metres) and beyond it bends by ``road_grade`` (rise per metre of depth,
+            > 0 uphill): a vertical curve, as real roads have. The planes file still
+            holds ``plane``, fitted near the car as KITTI's planes are, so a monocular
+            model that reads depth from where a car meets the road is misled beyond the
+            break, while disparity is not. inf / 0: a flat road (the default).
     """
 
     objects: list
@@ -92,6 +98,8 @@ class Scene:
     noise_sigma: float = 2.0
     gains: tuple = (1.0, 1.0)
     seed: tuple = (0,)
+    road_break: float = float("inf")
+    road_grade: float = 0.0
 
     @property
     def boxes(self) -> np.ndarray:
@@ -100,6 +108,21 @@ class Scene:
     @property
     def types(self) -> list:
         return [o.type for o in self.objects]
+
+    @property
+    def far_plane(self) -> np.ndarray:
+        """(4,) plane of the road beyond ``road_break``: ``plane`` tilted by ``road_grade``
+        about the break line (it meets ``plane`` at z = road_break)."""
+        a, b, c, d = (float(v) for v in self.plane)
+        if not np.isfinite(self.road_break) or self.road_grade == 0.0:
+            return self.plane.copy()
+        # height above the near plane of the far road: road_grade * (z - road_break)
+        return normalize_plane([a, b, c - self.road_grade, d + self.road_grade * self.road_break])
+
+    def ground_y(self, x, z):
+        """y of the road surface below (x, z) (camera frame, metres)."""
+        z = np.asarray(z, dtype=np.float64)
+        return np.where(z <= self.road_break, plane_y(self.plane, x, z), plane_y(self.far_plane, x, z))
 
 
 def sample_size(rng, typ: str) -> tuple:
@@ -213,14 +236,21 @@ def _walls_x(bg: Background):
     return (left[0] if left else bg.road_x - bg.road_half - 8.0), (right[0] if right else bg.road_x + bg.road_half + 8.0)
 
 
-def sample_scene(rng, P2, width: int, height: int) -> Scene:
+# where the road bends when it is not flat (``sample_scene(road_grade=...)``): metres ahead
+ROAD_BREAK_RANGE = (8.0, 35.0)
+
+
+def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0) -> Scene:
     """A random scene for the left camera ``P2`` and image size.
 
     Objects: Poisson counts per class (``COUNT_MEAN``), sizes from ``SIZE_STATS``,
     uniform yaw, depth uniform in ``DEPTH_RANGE``, lateral position from a column
     uniform in [-0.2 W, 1.2 W] at that depth (so some are truncated), between the
     building rows, with no footprint overlap (``BEV_MARGIN``); the bottom centre is
-    on the ground plane.
+    on the road surface. ``road_grade`` > 0: the road bends at a depth uniform in
+    ``ROAD_BREAK_RANGE`` by a grade change drawn from N(0, road_grade) clipped at
+    +-2.5 sigma (:class:`Scene`); 0 keeps it flat and draws nothing, so flat datasets
+    are unchanged.
     """
     P2 = np.asarray(P2, dtype=np.float64)
     f, cx, tx = P2[0, 0], P2[0, 2], P2[0, 3]
@@ -255,9 +285,15 @@ def sample_scene(rng, P2, width: int, height: int) -> Scene:
             break
     boxes = placed.copy()
     boxes[:, 4:6] -= 2 * BEV_MARGIN
+    road_break, grade = float("inf"), 0.0
+    if road_grade > 0:
+        road_break = float(rng.uniform(*ROAD_BREAK_RANGE))
+        grade = float(np.clip(rng.normal(0.0, road_grade), -2.5 * road_grade, 2.5 * road_grade))
+    scene = Scene([], plane, bg, road_break=road_break, road_grade=grade)
     if len(boxes):
-        boxes[:, 1] = plane_y(plane, boxes[:, 0], boxes[:, 2])
-    objects = [SceneObject(t, b, BUILDERS[t](b[3], b[4], b[5], rng)) for t, b in zip(placed_types, boxes)]
-    return Scene(objects, plane, bg, noise_sigma=float(rng.uniform(1.0, 3.0)),
-                 gains=(float(1 + rng.normal(0, 0.02)), float(1 + rng.normal(0, 0.02))),
-                 seed=tuple(int(v) for v in rng.integers(0, 2 ** 31, 2)))
+        boxes[:, 1] = scene.ground_y(boxes[:, 0], boxes[:, 2])
+    scene.objects = [SceneObject(t, b, BUILDERS[t](b[3], b[4], b[5], rng)) for t, b in zip(placed_types, boxes)]
+    scene.noise_sigma = float(rng.uniform(1.0, 3.0))
+    scene.gains = (float(1 + rng.normal(0, 0.02)), float(1 + rng.normal(0, 0.02)))
+    scene.seed = tuple(int(v) for v in rng.integers(0, 2 ** 31, 2))
+    return scene
