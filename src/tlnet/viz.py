@@ -112,8 +112,6 @@ def save_coherence_figure(path, model, inp, channels: int = 6) -> dict:
     Returns the scores of all channels and the box used.
     """
     import torch
-    from torchvision.ops import roi_align
-
     from .model.coherence import coherence_scores
 
     if not model.stereo:
@@ -124,12 +122,9 @@ def save_coherence_figure(path, model, inp, channels: int = 6) -> dict:
         raise ValueError("no proposal on this frame")
     with torch.no_grad():
         _, feat = model.backbone(inp.images.to(model.device))
-        rois = torch.cat([model._rois(box, inp.P2, inp.image_size, 0), model._rois(box, inp.P3, inp.image_size, 1)])
-        # the grid on which the model measures s_i for refinement, so the figure shows its scores
-        size = model.cfg.refine_roi_size * model.cfg.coherence_pool[1]
-        crops = roi_align(feat, rois, output_size=size, spatial_scale=1.0, sampling_ratio=model.cfg.roi_sampling,
-                          aligned=True)
-        left, right = crops[:1], crops[1:]
+        # the crops (on the grid) on which the model measures s_i for refinement: the figure
+        # shows the scores the model uses
+        left, right = model.roi_crops(feat, box, inp, "refine")
         s = coherence_scores(left, right, model.cfg.coherence)[0].cpu().numpy()
     order = np.argsort(-s)
     active = [c for c in order if left[0, c].abs().sum() > 0]

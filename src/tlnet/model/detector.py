@@ -186,20 +186,20 @@ class TLNet(nn.Module):
         rois = np.concatenate([np.full((len(b2d), 1), float(batch_index)), b2d], axis=1)
         return torch.from_numpy(rois).float().to(self.device)
 
-    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> torch.Tensor:
-        """RoIAlign of 3D boxes on the left map (and right map, fused, in stereo).
+    def roi_crops(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> tuple:
+        """Unfused RoIAlign crops of 3D boxes: ((N, C, s, s) left, (N, C, s, s) right or None).
 
         fmap: (1 or 2, C, H_in, W_in) with the left view at batch index 0 and the right
         at 1: the 4-channel bottleneck map for ``stage="rpn"``, the full pyramid map for
-        ``"refine"``; the stage picks the crop size, fusion and coherence grid of the
-        config. In stereo the pair is cropped ``coherence_pool`` times finer so that the
-        coherence is measured on that grid (see :func:`tlnet.model.coherence.fuse`).
-        Returns (N, C', size, size).
+        ``"refine"``. Each box is projected with P2 into the left map and, in stereo,
+        with P3 into the right one. s is the stage's head input size, times
+        ``coherence_pool`` in stereo: the grid on which s_i is measured (see
+        :func:`tlnet.model.coherence.fuse`).
         """
         cfg = self.cfg
-        rpn = stage == "rpn"
-        if not rpn and stage != "refine":
+        if stage not in ("rpn", "refine"):
             raise ValueError(f"unknown stage {stage!r} (rpn or refine)")
+        rpn = stage == "rpn"
         size = cfg.rpn_roi_size if rpn else cfg.refine_roi_size
         pool = cfg.coherence_pool[0 if rpn else 1] if self.stereo else 1
         rois = [self._rois(boxes, inp.P2, inp.image_size, 0)]
@@ -208,10 +208,20 @@ class TLNet(nn.Module):
         crops = roi_align(fmap, torch.cat(rois), output_size=size * pool, spatial_scale=1.0,
                           sampling_ratio=cfg.roi_sampling, aligned=True)
         if not self.stereo:
-            return crops
+            return crops, None
         left, right = crops.split(len(boxes))
-        return fuse(left, right, cfg.fusion_rpn if rpn else cfg.fusion_refine, cfg.coherence, pool, cfg.fused_maps,
-                    rpn=rpn)
+        return left, right
+
+    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> torch.Tensor:
+        """The head input of 3D boxes: (N, C', size, size) left crops in mono; in stereo the
+        left and right crops of :meth:`roi_crops` fused as the config's fusion says."""
+        left, right = self.roi_crops(fmap, boxes, inp, stage)
+        if right is None:
+            return left
+        cfg = self.cfg
+        rpn = stage == "rpn"
+        return fuse(left, right, cfg.fusion_rpn if rpn else cfg.fusion_refine, cfg.coherence,
+                    cfg.coherence_pool[0 if rpn else 1], cfg.fused_maps, rpn=rpn)
 
     # ------------------------------------------------------------------ stages
 
