@@ -1,0 +1,128 @@
+"""Does the model tell the right depth from a wrong one? Ground truths slid along their ray.
+
+Usage:
+    python benchmarks/depth_probe.py --checkpoint C --data ROOT [--split val] [--frames 200]
+        [--shifts -4,-3,-2,-1,-0.5,0,0.5,1,2,3,4] [--plot depth_probe.png]
+
+Every labelled Car of the frames (moderate or easier, nearer than 50 m) is moved along
+the left camera's ray through its centre by each shift (metres of depth; the left image
+of the box barely changes, its right image moves by the change of disparity), and the
+trained model scores the moved box:
+
+* ``refine p``: the refinement head's Car probability of the moved box taken as a
+  proposal (mono and stereo): how sharply the detector's confidence peaks at the true
+  depth. A model that reads depth well scores the true box highest.
+* ``|dz| after``: median depth error of the moved box once the refinement head's
+  regression is applied: 0 would be a head that brings every shifted box back; equal
+  to the shift, a head that does not correct depth at all.
+* ``s rpn`` / ``s refine`` (stereo only): the mean over channels of the coherence s_i of
+  the left/right RoI pair of the moved box, on the model's own RPN and refinement crops:
+  TLNet's premise is that s_i is highest when the 3D box is where the object is.
+* ``s image`` / ``r image`` (stereo only): the coherence on the input pixels themselves
+  (the three colour channels, cropped on the refinement grid), with the model's variant
+  and mean-centred (``official``, a correlation): whether the pair itself holds the depth
+  signal at this resolution, whatever the backbone learnt.
+
+Prints the means per shift and draws them (``--plot``). No training, a minute or two.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from tlnet.data.dataset import KittiDataset
+from tlnet.evaluation.kitti import in_difficulty
+from tlnet.inference import load_model
+from tlnet.model.anchors import decode_refine
+from tlnet.model.coherence import coherence_scores
+from tlnet.model.detector import make_input
+
+
+def slide(boxes: np.ndarray, P2: np.ndarray, dz) -> np.ndarray:
+    """(N, 7) boxes moved along the left camera's ray through their centre by ``dz`` metres of depth."""
+    out = boxes.copy()
+    centre = np.array([-P2[0, 3] / P2[0, 0], 0.0, 0.0])  # optical centre of camera 2 (KITTI-like P2)
+    scale = (boxes[:, 2] + dz) / boxes[:, 2]
+    out[:, :3] = centre + (boxes[:, :3] - centre) * scale[:, None]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--shifts", default="-4,-3,-2,-1,-0.5,0,0.5,1,2,3,4")
+    ap.add_argument("--plot", default=None)
+    args = ap.parse_args()
+    shifts = [float(s) for s in args.shifts.split(",")]
+    model, cfg = load_model(args.checkpoint, "cpu")
+    stereo = model.stereo
+    ds = KittiDataset(args.data, args.split, stereo=stereo)
+    sums = {k: np.zeros(len(shifts)) for k in ("refine p", "s rpn", "s refine", "s image", "r image")}
+    dz_after = [[] for _ in shifts]
+    count = 0
+    with torch.no_grad():
+        for i in range(min(args.frames, len(ds))):
+            frame = ds[i]
+            cars = frame.labels.of_type("Car")
+            keep = in_difficulty(cars.box2d[:, 3] - cars.box2d[:, 1], cars.occluded, cars.truncated, "moderate")
+            keep &= cars.boxes[:, 2] < 50.0
+            if not keep.any():
+                continue
+            gt = cars.boxes[keep]
+            inp = make_input(frame, cfg.model)
+            _, feat = model.backbone(inp.images.to(model.device))
+            rpn_map = model.bottleneck(feat)
+            for k, dz in enumerate(shifts):
+                boxes = slide(gt, frame.P2, dz)
+                cls, box, ori = model.refine(model.roi_features(feat, boxes, inp, "refine"))
+                sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
+                refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation)
+                dz_after[k].append(np.abs(refined[:, 2] - gt[:, 2]))
+                if stereo:
+                    images = inp.images.to(model.device)
+                    for name, fmap, stage, variant in (("s rpn", rpn_map, "rpn", cfg.model.coherence),
+                                                       ("s refine", feat, "refine", cfg.model.coherence),
+                                                       ("s image", images, "refine", cfg.model.coherence),
+                                                       ("r image", images, "refine", "official")):
+                        left, right = model.roi_crops(fmap, boxes, inp, stage)
+                        sums[name][k] += coherence_scores(left, right, variant).mean(1).sum().item()
+            count += len(gt)
+    keys = ["refine p", "|dz| after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
+    means = {k: sums[k] / max(count, 1) for k in keys if k in sums}
+    means["|dz| after"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_after])
+    print(f"{args.checkpoint}: {cfg.model.mode}, {count} cars (moderate, z < 50 m) of {min(args.frames, len(ds))} "
+          f"{args.split} frames")
+    print("| shift (m) | " + " | ".join(keys) + " |")
+    print("|---" * (len(keys) + 1) + "|")
+    for k, dz in enumerate(shifts):
+        print(f"| {dz:+.1f} | " + " | ".join(f"{means[n][k]:.4f}" for n in keys) + " |")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        cols = min(3, len(keys))
+        rows = -(-len(keys) // cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 2.7 * rows), squeeze=False)
+        for ax in axes.flat[len(keys):]:
+            ax.axis("off")
+        for ax, name in zip(axes.flat, keys):
+            ax.plot(shifts, means[name], "o-")
+            ax.axvline(0.0, color="grey", lw=0.8)
+            ax.set_xlabel("depth shift of the true box (m)")
+            ax.set_title(name, fontsize=9)
+        fig.suptitle(f"{cfg.model.mode}: {args.checkpoint}", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=110)
+        print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
