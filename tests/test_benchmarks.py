@@ -1,0 +1,45 @@
+"""Helpers of the benchmark scripts that their figures rest on."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tlnet.data.synth import make_calib
+from tlnet.geometry import project_box3d_to_2d, stereo_baseline
+
+
+def _load(name):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_depth_probe_slides_along_the_left_ray():
+    slide = _load("depth_probe").slide
+    c = make_calib()
+    P2, P3 = c["P2"], c["P3"]
+    box = np.array([[3.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.3]])
+    for dz in (-4.0, 1.0, 3.0):
+        moved = slide(box, P2, dz)
+        assert moved[0, 2] == pytest.approx(20.0 + dz)
+        assert np.allclose(moved[0, 3:], box[0, 3:])  # size and yaw unchanged
+
+        def uv(b, P):
+            p = P @ np.append(b[0, :3], 1.0)
+            return p[:2] / p[2]
+
+        # the centre stays on its left pixel; its right pixel moves by the change of f*b/z
+        assert np.allclose(uv(moved, P2), uv(box, P2), atol=1e-9)
+        f, b = P2[0, 0], stereo_baseline(P2, P3)
+        shift = (uv(box, P2)[0] - uv(box, P3)[0]) - (uv(moved, P2)[0] - uv(moved, P3)[0])
+        assert shift == pytest.approx(f * b * (1 / 20.0 - 1 / (20.0 + dz)), rel=1e-9)
+        # and its 2D box shrinks with depth
+        w0 = np.diff(project_box3d_to_2d(box, P2, (1242, 375))[0][0, [0, 2]])
+        w1 = np.diff(project_box3d_to_2d(moved, P2, (1242, 375))[0][0, [0, 2]])
+        assert (w1 < w0) == (dz > 0)
