@@ -12,7 +12,7 @@ trained model scores the moved box:
 * ``refine p``: the refinement head's Car probability of the moved box taken as a
   proposal (mono and stereo): how sharply the detector's confidence peaks at the true
   depth. A model that reads depth well scores the true box highest.
-* ``|dz| after``: median depth error of the moved box once the refinement head's
+* ``dz after``: median depth error of the moved box once the refinement head's
   regression is applied: 0 would be a head that brings every shifted box back; equal
   to the shift, a head that does not correct depth at all.
 * ``s rpn`` / ``s refine`` (stereo only): the mean over channels of the coherence s_i of
@@ -93,9 +93,9 @@ def main() -> None:
                         left, right = model.roi_crops(fmap, boxes, inp, stage)
                         sums[name][k] += coherence_scores(left, right, variant).mean(1).sum().item()
             count += len(gt)
-    keys = ["refine p", "|dz| after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
+    keys = ["refine p", "dz after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
     means = {k: sums[k] / max(count, 1) for k in keys if k in sums}
-    means["|dz| after"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_after])
+    means["dz after"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_after])
     print(f"{args.checkpoint}: {cfg.model.mode}, {count} cars (moderate, z < 50 m) of {min(args.frames, len(ds))} "
           f"{args.split} frames")
     print("| shift (m) | " + " | ".join(keys) + " |")
