@@ -12,6 +12,8 @@ trained model scores the moved box:
 * ``refine p``: the refinement head's Car probability of the moved box taken as a
   proposal (mono and stereo): how sharply the detector's confidence peaks at the true
   depth. A model that reads depth well scores the true box highest.
+* ``rpn p``: the RPN's objectness of the moved box taken as an anchor: the same question
+  for the stage whose winners become the proposals.
 * ``dz after``: median depth error of the moved box once the refinement head's
   regression is applied: 0 would be a head that brings every shifted box back; equal
   to the shift, a head that does not correct depth at all.
@@ -63,7 +65,7 @@ def main() -> None:
     model, cfg = load_model(args.checkpoint, "cpu")
     stereo = model.stereo
     ds = KittiDataset(args.data, args.split, stereo=stereo)
-    sums = {k: np.zeros(len(shifts)) for k in ("refine p", "s rpn", "s refine", "s image", "r image")}
+    sums = {k: np.zeros(len(shifts)) for k in ("refine p", "rpn p", "s rpn", "s refine", "s image", "r image")}
     dz_after = [[] for _ in shifts]
     count = 0
     with torch.no_grad():
@@ -82,6 +84,8 @@ def main() -> None:
                 boxes = slide(gt, frame.P2, dz)
                 cls, box, ori = model.refine(model.roi_features(feat, boxes, inp, "refine"))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
+                logits, _ = model.rpn(model.roi_features(rpn_map, boxes, inp, "rpn"))
+                sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()
                 refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation)
                 dz_after[k].append(np.abs(refined[:, 2] - gt[:, 2]))
                 if stereo:
@@ -93,7 +97,7 @@ def main() -> None:
                         left, right = model.roi_crops(fmap, boxes, inp, stage)
                         sums[name][k] += coherence_scores(left, right, variant).mean(1).sum().item()
             count += len(gt)
-    keys = ["refine p", "dz after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
+    keys = ["refine p", "rpn p", "dz after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
     means = {k: sums[k] / max(count, 1) for k in keys if k in sums}
     means["dz after"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_after])
     print(f"{args.checkpoint}: {cfg.model.mode}, {count} cars (moderate, z < 50 m) of {min(args.frames, len(ds))} "
