@@ -13,7 +13,9 @@ Rows: ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` an
 mean-centred maps it feeds its heads); ``mono_long`` (mono with the 7,200 iterations its
 30-minute budget holds beside another run; the other rows run 5,400); ``mono_12k`` (mono
 alone on both cores, 12,000 iterations in its 30 minutes); ``stereo_seed1`` (``stereo`` with
-seed 1, to see the seed-to-seed spread). A row whose
+seed 1, to see the seed-to-seed spread). The same rows run on any dataset, e.g. the
+bent-road one (``tlnet synth --out data/hills2k --frames 2000 --seed 0 --road-grade 0.02``,
+``--data data/hills2k --out runs/hills``). A row whose
 ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
 after an interruption (training itself resumes with ``tlnet train --resume``).
 """
