@@ -140,6 +140,17 @@ def _wall_albedo(wall, y_h, z, bg):
     return col
 
 
+def _plane_hit(plane, C, dx, dy, dz):
+    """(n . d, ray parameter t) (P,) float32 of each pixel ray from C to a ground plane
+    (a, b, c, d), t = inf where the ray does not go down to it."""
+    a, b, c, dp = (float(v) for v in plane)  # python floats keep float32 arrays float32
+    cam_h = a * float(C[0]) + b * float(C[1]) + c * float(C[2]) + dp  # height of the camera above it
+    nd = a * dx + b * dy + c * dz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(nd < -1e-6, np.float32(-cam_h) / nd, np.float32(np.inf)).astype(np.float32)
+    return nd, t
+
+
 def _render_background(scene: Scene, C, d, height, width):
     """Nearest background surface per pixel.
 
@@ -158,18 +169,11 @@ def _render_background(scene: Scene, C, d, height, width):
     cx_, cy_, cz_ = (float(v) for v in C)  # python floats keep float32 arrays float32
     dx, dy, dz = (arr.ravel() for arr in d)
     n_pix = dx.size
-    cam_h = a * cx_ + b * cy_ + c * cz_ + dp  # height of this camera above the road
-    nd = a * dx + b * dy + c * dz
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(nd < -1e-6, np.float32(-cam_h) / nd, np.float32(np.inf)).astype(np.float32)
+    nd, t = _plane_hit(scene.plane, C, dx, dy, dz)
     if np.isfinite(scene.road_break) and scene.road_grade != 0.0:
         # a bent road: the near plane's hit counts up to the break, the far plane's beyond
         # it (the camera is before the break, so the first crossing is the one seen)
-        a2, b2, c2, d2 = (float(v) for v in scene.far_plane)
-        nd2 = a2 * dx + b2 * dy + c2 * dz
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t2 = np.where(nd2 < -1e-6, np.float32(-(a2 * cx_ + b2 * cy_ + c2 * cz_ + d2)) / nd2,
-                          np.float32(np.inf)).astype(np.float32)
+        nd2, t2 = _plane_hit(scene.far_plane, C, dx, dy, dz)
         zb = np.float32(scene.road_break)
         beyond = ~(cz_ + t * dz <= zb)  # also where the near plane is never hit
         far_ok = beyond & (cz_ + t2 * dz > zb)

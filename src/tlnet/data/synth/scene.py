@@ -9,6 +9,7 @@ by hand with :func:`make_scene`; :func:`sample_scene` draws a random one.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -113,9 +114,9 @@ class Scene:
     def far_plane(self) -> np.ndarray:
         """(4,) plane of the road beyond ``road_break``: ``plane`` tilted by ``road_grade``
         about the break line (it meets ``plane`` at z = road_break)."""
-        a, b, c, d = (float(v) for v in self.plane)
         if not np.isfinite(self.road_break) or self.road_grade == 0.0:
             return self.plane.copy()
+        a, b, c, d = (float(v) for v in self.plane)
         # height above the near plane of the far road: road_grade * (z - road_break)
         return normalize_plane([a, b, c - self.road_grade, d + self.road_grade * self.road_break])
 
@@ -289,11 +290,10 @@ def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0) -> S
     if road_grade > 0:
         road_break = float(rng.uniform(*ROAD_BREAK_RANGE))
         grade = float(np.clip(rng.normal(0.0, road_grade), -2.5 * road_grade, 2.5 * road_grade))
-    scene = Scene([], plane, bg, road_break=road_break, road_grade=grade)
+    road = Scene([], plane, bg, road_break=road_break, road_grade=grade)  # the ground, to stand objects on
     if len(boxes):
-        boxes[:, 1] = scene.ground_y(boxes[:, 0], boxes[:, 2])
-    scene.objects = [SceneObject(t, b, BUILDERS[t](b[3], b[4], b[5], rng)) for t, b in zip(placed_types, boxes)]
-    scene.noise_sigma = float(rng.uniform(1.0, 3.0))
-    scene.gains = (float(1 + rng.normal(0, 0.02)), float(1 + rng.normal(0, 0.02)))
-    scene.seed = tuple(int(v) for v in rng.integers(0, 2 ** 31, 2))
-    return scene
+        boxes[:, 1] = road.ground_y(boxes[:, 0], boxes[:, 2])
+    objects = [SceneObject(t, b, BUILDERS[t](b[3], b[4], b[5], rng)) for t, b in zip(placed_types, boxes)]
+    return dataclasses.replace(road, objects=objects, noise_sigma=float(rng.uniform(1.0, 3.0)),
+                               gains=(float(1 + rng.normal(0, 0.02)), float(1 + rng.normal(0, 0.02))),
+                               seed=tuple(int(v) for v in rng.integers(0, 2 ** 31, 2)))
