@@ -15,7 +15,10 @@ mean-centred maps it feeds its heads); ``mono_long`` (mono with the 7,200 iterat
 alone on both cores, 12,000 iterations in its 30 minutes); ``stereo_seed1`` (``stereo`` with
 seed 1, to see the seed-to-seed spread). The same rows run on any dataset, e.g. the
 bent-road one (``tlnet synth --out data/hills2k --frames 2000 --seed 0 --road-grade 0.02``,
-``--data data/hills2k --out runs/hills``). A row whose
+``--data data/hills2k --out runs/hills``) and the same roads seen with a 1.6 m baseline
+(``tlnet synth --out data/hills2k_b16 --frames 2000 --seed 0 --road-grade 0.02 --baseline 1.6``,
+the paper's disparity pixels at the small input; its left images and labels are those of
+``hills2k``, so mono rows carry over). A row whose
 ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
 after an interruption (training itself resumes with ``tlnet train --resume``).
 """

@@ -350,3 +350,23 @@ def test_road_grade_is_checked_and_recorded(tmp_path):
     stats = generate_dataset(tmp_path / "hills", 1, width=64, height=32, workers=1, progress=False,
                              contact_sheet=False, road_grade=0.02)
     assert stats["road_grade"] == 0.02
+
+
+def test_wider_baseline_moves_the_right_camera_only(tmp_path):
+    kitti = render_frame(3, seed=13, width=W, height=H)
+    wide = render_frame(3, seed=13, width=W, height=H, baseline=1.6)
+    # same scene, same left camera: left image and labels are identical
+    assert np.array_equal(kitti.left.image, wide.left.image)
+    assert np.array_equal(kitti.labels.boxes, wide.labels.boxes)
+    assert np.array_equal(kitti.calib["P2"], wide.calib["P2"])
+    assert stereo_baseline(kitti.calib["P2"], kitti.calib["P3"]) == pytest.approx(0.5327, abs=1e-4)
+    assert stereo_baseline(wide.calib["P2"], wide.calib["P3"]) == pytest.approx(1.6, abs=1e-9)
+    assert not np.array_equal(kitti.right.image, wide.right.image)
+    with pytest.raises(TLNetError, match="baseline"):
+        generate_dataset(tmp_path / "bad", 1, width=64, height=32, progress=False, baseline=0.0)
+    stats = generate_dataset(tmp_path / "wide", 1, width=64, height=32, workers=1, progress=False,
+                             contact_sheet=False, baseline=1.6)
+    assert stats["baseline"] == 1.6
+    calib = read_calib(tmp_path / "wide" / "training" / "calib" / "000000.txt")
+    # the written calib carries the baseline to the loader (disparity = f * b / z)
+    assert stereo_baseline(calib.P2, calib.P3) == pytest.approx(1.6, abs=1e-6)

@@ -21,6 +21,10 @@ def register(sub) -> None:
                    help="std of the grade change where the road bends ahead (rise per metre, e.g. 0.03): the "
                         "planes file stays the near road, as KITTI's, so ground contact no longer gives exact depth; "
                         "default 0: flat roads")
+    p.add_argument("--baseline", type=float, default=None,
+                   help="stereo baseline in metres (default KITTI's 0.5327): moves the right camera only, so left "
+                        "images and labels stay the same; 1.6 gives the disparities of a 1248-px-wide image at a "
+                        "416-px input")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a non-empty --out (removes only files this command writes)")
@@ -30,10 +34,12 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..data.synth import format_stats, generate_dataset
+    from ..data.synth.camera import KITTI_BASELINE
 
     stats = generate_dataset(args.out, args.frames, seed=args.seed, val_fraction=args.val_fraction,
                              width=args.width, height=args.height, workers=args.workers, force=args.force,
-                             progress=not args.no_progress, road_grade=args.road_grade)
+                             progress=not args.no_progress, road_grade=args.road_grade,
+                             baseline=KITTI_BASELINE if args.baseline is None else args.baseline)
     print(format_stats(stats))
     print(f"wrote {args.out} (stats.json, contact_sheet.png)")
     return 0

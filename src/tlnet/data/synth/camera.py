@@ -31,6 +31,7 @@ KITTI_CX, KITTI_CY = 609.5593, 172.854
 # x offsets (metres) of the colour cameras from camera 0: P[0,3] = -f * x_cam
 CAM2_X = -44.85728 / KITTI_F   # -0.06217 m
 CAM3_X = 339.5242 / KITTI_F    #  0.47055 m
+KITTI_BASELINE = CAM3_X - CAM2_X  # 0.53272 m, camera 2 to camera 3
 # KITTI's velodyne -> camera rotation (x_cam = -y_velo, y_cam = -z_velo, z_cam = x_velo)
 # with the typical lever arm of the recording car (LiDAR 0.27 m behind and 0.08 m
 # above camera 0).
@@ -47,8 +48,13 @@ _TR_IMU_TO_VELO = np.array([
 ])
 
 
-def make_calib(width: int = KITTI_WIDTH, height: int = KITTI_HEIGHT) -> dict:
+def make_calib(width: int = KITTI_WIDTH, height: int = KITTI_HEIGHT, baseline: float = KITTI_BASELINE) -> dict:
     """Calibration of a synthetic frame of ``width`` x ``height`` pixels.
+
+    ``baseline`` (metres) is the distance from camera 2 to camera 3; camera 2 stays
+    where KITTI has it, so changing the baseline changes P3 (and the right image)
+    only. A wider baseline scales every disparity by ``baseline / 0.5327``: the
+    disparity a KITTI-width image would show, at a smaller input.
 
     Returns:
         dict with ``P0``..``P3`` (3, 4) rectified projection matrices (camera 0 frame
@@ -69,7 +75,7 @@ def make_calib(width: int = KITTI_WIDTH, height: int = KITTI_HEIGHT) -> dict:
         "P0": P(0.0),
         "P1": P(0.53715),  # the grey right camera, as in KITTI
         "P2": P(CAM2_X),
-        "P3": P(CAM3_X),
+        "P3": P(CAM2_X + float(baseline)),
         "R0_rect": np.eye(3),
         "Tr_velo_to_cam": _TR_VELO_TO_CAM.copy(),
         "Tr_imu_to_velo": _TR_IMU_TO_VELO.copy(),

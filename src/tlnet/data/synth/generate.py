@@ -32,7 +32,7 @@ from ...errors import TLNetError
 from ...evaluation.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, in_difficulty
 from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, atomic_write_text, format_calib, format_plane, write_labels
-from .camera import KITTI_HEIGHT, make_calib
+from .camera import KITTI_BASELINE, KITTI_HEIGHT, make_calib
 from .render import View, render_view
 from .scene import Scene, sample_scene
 
@@ -144,9 +144,13 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
 
 
 def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375,
-                 road_grade: float = 0.0) -> SynthFrame:
-    """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes)."""
-    calib = make_calib(width, height)
+                 road_grade: float = 0.0, baseline: float = KITTI_BASELINE) -> SynthFrame:
+    """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes).
+
+    The scene depends on (seed, index, road_grade) only: ``baseline`` moves the right
+    camera, so the left image and the labels are the same for every baseline.
+    """
+    calib = make_calib(width, height, baseline)
     scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade)
     return render_scene(scene, width, height, calib)
 
@@ -184,8 +188,8 @@ def _label_summary(labels: Objects) -> list:
 
 
 def _work(job):
-    root, index, seed, width, height, road_grade = job
-    frame = render_frame(index, seed, width, height, road_grade)
+    root, index, seed, width, height, road_grade, baseline = job
+    frame = render_frame(index, seed, width, height, road_grade, baseline)
     write_frame(root, f"{index:06d}", frame)
     return index, _label_summary(frame.labels)
 
@@ -246,7 +250,8 @@ def _prepare_out(out: Path, force: bool) -> None:
 
 def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5, width: int = 1242,
                      height: int = 375, workers: int | None = None, force: bool = False,
-                     progress: bool = True, contact_sheet: bool = True, road_grade: float = 0.0) -> dict:
+                     progress: bool = True, contact_sheet: bool = True, road_grade: float = 0.0,
+                     baseline: float = KITTI_BASELINE) -> dict:
     """Write a synthetic stereo dataset in the KITTI object layout.
 
     Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
@@ -260,6 +265,8 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         force: overwrite a non-empty ``out`` (only this generator's files are removed).
         road_grade: std of the grade change where the road bends (rise per metre,
             e.g. 0.03); 0 keeps every road flat (see :func:`sample_scene`).
+        baseline: stereo baseline in metres (default KITTI's 0.5327); only P3 and
+            the right images depend on it (see :func:`make_calib`).
 
     Returns:
         The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
@@ -278,10 +285,13 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         raise TLNetError(f"--workers must be at least 1, got {workers}")
     if not 0.0 <= float(road_grade) <= 0.2:
         raise TLNetError(f"--road-grade must be in [0, 0.2] (rise per metre), got {road_grade}")
+    if not 0.05 <= float(baseline) <= 5.0:
+        raise TLNetError(f"--baseline must be in [0.05, 5] metres, got {baseline}")
     out = Path(out)
     _prepare_out(out, force)
     frames = int(frames)
-    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade)) for i in range(frames)]
+    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline))
+            for i in range(frames)]
     per_frame: list = [None] * frames
     start = time.perf_counter()
     bar = None
@@ -316,6 +326,7 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     atomic_write_text(out / "ImageSets" / "trainval.txt", "".join(i + "\n" for i in ids))
     stats = summarise(per_frame, width, height, int(seed), n_train)
     stats["road_grade"] = float(road_grade)
+    stats["baseline"] = round(float(baseline), 5)
     atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
     if contact_sheet:
         # show busy frames: the first four with at least two labelled cars
@@ -393,7 +404,9 @@ def format_stats(stats: dict) -> str:
     """Human-readable summary lines of :func:`generate_dataset`'s result."""
     lines = [f"frames: {stats['frames']} (train {stats['train']}, val {stats['val']}), "
              f"{stats['width']}x{stats['height']}, seed {stats['seed']}"
-             + (f", road grade sigma {stats['road_grade']}" if stats.get("road_grade") else "")]
+             + (f", road grade sigma {stats['road_grade']}" if stats.get("road_grade") else "")
+             + (f", baseline {stats['baseline']} m"
+                if abs(stats.get("baseline", KITTI_BASELINE) - KITTI_BASELINE) > 1e-4 else "")]
     if "seconds" in stats:
         lines[0] += f", {stats['seconds']:.1f} s ({stats['frames_per_second']:.2f} frames/s)"
     lines.append("objects: " + (", ".join(f"{k} {v}" for k, v in stats["objects"].items()) or "none"))
