@@ -42,7 +42,8 @@ def test_detect_stereo_and_mono_write_results_and_picture(scene, checkpoints, tm
                                              str(tmp_path / "s")]) == 0
     assert "stereo model" in capsys.readouterr().out
     _check_result(tmp_path / "s" / "000000.txt")
-    assert Image.open(tmp_path / "s" / "000000.png").size[0] > 400
+    with Image.open(tmp_path / "s" / "000000.png") as picture:
+        assert picture.size[0] > 400
     left_only = _pair(scene)[:2] + _pair(scene)[4:]
     assert main(["detect"] + left_only + ["--checkpoint", str(checkpoints["mono"]), "--out", str(tmp_path / "m")]) == 0
     _check_result(tmp_path / "m" / "000000.txt")

@@ -54,8 +54,9 @@ def draw_boxes(ax, image: np.ndarray, P: np.ndarray, gt=None, pred=None, scores=
     if pred is not None and scores is not None:
         for box, s in zip(np.asarray(pred), scores):
             uv = project_points(box[None, :3] - [[0, box[3], 0]], P)[0]
-            if np.isfinite(uv).all():
-                ax.text(uv[0], uv[1] - 2, f"{s:.2f}", color=PRED_COLOUR, fontsize=6)
+            # a label outside the image would stretch the figure layout around it
+            if np.isfinite(uv).all() and 0 <= uv[0] < image.shape[1] and 0 <= uv[1] < image.shape[0]:
+                ax.text(uv[0], uv[1] - 2, f"{s:.2f}", color=PRED_COLOUR, fontsize=6, clip_on=True)
     ax.set_xlim(0, image.shape[1])
     ax.set_ylim(image.shape[0], 0)
     ax.set_axis_off()
@@ -89,13 +90,13 @@ def save_detection_figure(path, left, P2, right=None, P3=None, gt=None, pred=Non
     """Left (and right) image with boxes, plus the bird's-eye view, as one PNG."""
     plt = _plt()
     rows = 2 if right is not None else 1
-    fig = plt.figure(figsize=(14, 3.2 * rows + 0.5))
+    # constrained layout: tight_layout gives up (with a warning) on small images
+    fig = plt.figure(figsize=(14, 3.2 * rows + 0.5), layout="constrained")
     grid = fig.add_gridspec(rows, 2, width_ratios=[4, 1])
     draw_boxes(fig.add_subplot(grid[0, 0]), left, P2, gt, pred, scores, title=f"{title} left".strip())
     if right is not None:
         draw_boxes(fig.add_subplot(grid[1, 0]), right, P3, gt, pred, None, title="right")
     draw_bev(fig.add_subplot(grid[:, 1]), P2, left.shape[1], gt, pred)
-    fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
