@@ -12,15 +12,15 @@ Rows: ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` an
 ``stereo_official`` (the official code's mean-centred, clamped coherence, reweighting the
 mean-centred maps it feeds its heads); ``mono_long`` (mono with the 7,200 iterations its
 30-minute budget holds beside another run; the other rows run 5,400); ``mono_12k`` (mono
-alone on both cores, 12,000 iterations in its 30 minutes); ``stereo_seed1`` (``stereo`` with
-seed 1, to see the seed-to-seed spread). The same rows run on any dataset, e.g. the
-bent-road one (``tlnet synth --out data/hills2k --frames 2000 --seed 0 --road-grade 0.02``,
-``--data data/hills2k --out runs/hills``) and the same roads seen with a 1.6 m baseline
-(``tlnet synth --out data/hills2k_b16 --frames 2000 --seed 0 --road-grade 0.02 --baseline 1.6``,
-the paper's disparity pixels at the small input; its left images and labels are those of
-``hills2k``, so mono rows carry over). A row whose
-``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script can be rerun
-after an interruption (training itself resumes with ``tlnet train --resume``).
+alone on both cores, 12,000 iterations in its 30 minutes); ``stereo_seed1`` and
+``stereo_seed2`` (``stereo`` with seeds 1 and 2, to see the seed-to-seed spread). The same
+rows run on any dataset, e.g. the bent-road one (``tlnet synth --out data/hills2k --frames
+2000 --seed 0 --road-grade 0.02``, ``--data data/hills2k --out runs/hills``) and the same
+roads seen with a 1.6 m baseline (``tlnet synth --out data/hills2k_b16 --frames 2000 --seed
+0 --road-grade 0.02 --baseline 1.6``: the disparity pixels of the paper's 1248-px input at
+the small one; its left images and labels are those of ``hills2k``, so mono rows carry
+over). A row whose ``RUN/final.pt`` and ``RUN/eval.json`` exist is reused, so the script
+can be rerun after an interruption (training itself resumes with ``tlnet train --resume``).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ ROWS = {  # the extra tlnet train arguments of each row
     "mono_12k": ["--mode", "mono", "--set", "train.stage_iters=1100,2200,7600,1100"],
     # the same TLNet row with another seed: how far one seed's AP can move
     "stereo_seed1": ["--mode", "stereo", "--set", "train.seed=1"],
+    "stereo_seed2": ["--mode", "stereo", "--set", "train.seed=2"],
 }
 
 
