@@ -90,13 +90,13 @@ def save_detection_figure(path, left, P2, right=None, P3=None, gt=None, pred=Non
     """Left (and right) image with boxes, plus the bird's-eye view, as one PNG."""
     plt = _plt()
     rows = 2 if right is not None else 1
-    # constrained layout: tight_layout gives up (with a warning) on small images
-    fig = plt.figure(figsize=(14, 3.2 * rows + 0.5), layout="constrained")
+    fig = plt.figure(figsize=(14, 3.2 * rows + 0.5))
     grid = fig.add_gridspec(rows, 2, width_ratios=[4, 1])
     draw_boxes(fig.add_subplot(grid[0, 0]), left, P2, gt, pred, scores, title=f"{title} left".strip())
     if right is not None:
         draw_boxes(fig.add_subplot(grid[1, 0]), right, P3, gt, pred, None, title="right")
     draw_bev(fig.add_subplot(grid[:, 1]), P2, left.shape[1], gt, pred)
+    fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
