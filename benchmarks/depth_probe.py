@@ -79,23 +79,26 @@ def main() -> None:
                 continue
             gt = cars.boxes[keep]
             inp = make_input(frame, cfg.model)
-            _, feat = model.backbone(inp.images.to(model.device))
+            images = inp.images.to(model.device)
+            _, feat = model.backbone(images)
             rpn_map = model.bottleneck(feat)
             for k, dz in enumerate(shifts):
                 boxes = slide(gt, frame.P2, dz)
-                cls, box, ori = model.refine(model.roi_features(feat, boxes, inp, "refine"))
+                # one RoIAlign per stage: the same crops feed the head and, in stereo, s_i
+                refine_crops = model.roi_crops(feat, boxes, inp, "refine")
+                rpn_crops = model.roi_crops(rpn_map, boxes, inp, "rpn")
+                cls, box, ori = model.refine(model.fuse_crops(*refine_crops, "refine"))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
-                logits, _ = model.rpn(model.roi_features(rpn_map, boxes, inp, "rpn"))
+                logits, _ = model.rpn(model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()
                 refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation)
                 dz_after[k].append(np.abs(refined[:, 2] - gt[:, 2]))
                 if stereo:
-                    images = inp.images.to(model.device)
-                    for name, fmap, stage, variant in (("s rpn", rpn_map, "rpn", cfg.model.coherence),
-                                                       ("s refine", feat, "refine", cfg.model.coherence),
-                                                       ("s image", images, "refine", cfg.model.coherence),
-                                                       ("r image", images, "refine", "official")):
-                        left, right = model.roi_crops(fmap, boxes, inp, stage)
+                    image_crops = model.roi_crops(images, boxes, inp, "refine")
+                    for name, (left, right), variant in (("s rpn", rpn_crops, cfg.model.coherence),
+                                                         ("s refine", refine_crops, cfg.model.coherence),
+                                                         ("s image", image_crops, cfg.model.coherence),
+                                                         ("r image", image_crops, "official")):
                         sums[name][k] += coherence_scores(left, right, variant).mean(1).sum().item()
             count += len(gt)
     keys = ["refine p", "rpn p", "dz after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])

@@ -215,7 +215,11 @@ class TLNet(nn.Module):
     def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> torch.Tensor:
         """The head input of 3D boxes: (N, C', size, size) left crops in mono; in stereo the
         left and right crops of :meth:`roi_crops` fused as the config's fusion says."""
-        left, right = self.roi_crops(fmap, boxes, inp, stage)
+        return self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage), stage)
+
+    def fuse_crops(self, left: torch.Tensor, right, stage: str) -> torch.Tensor:
+        """Head input from :meth:`roi_crops`' output: ``left`` as it is in mono (``right`` is
+        None), in stereo the pair fused as the config says for ``stage``."""
         if right is None:
             return left
         cfg = self.cfg
