@@ -80,16 +80,16 @@ def main() -> None:
             gt = cars.boxes[keep]
             inp = make_input(frame, cfg.model)
             images = inp.images.to(model.device)
-            _, feat = model.backbone(images)
-            rpn_map = model.bottleneck(feat)
+            _, feat, _ = model.features(inp)
+            rpn_map = model.rpn_map(feat)
             for k, dz in enumerate(shifts):
                 boxes = slide(gt, frame.P2, dz)
                 # one RoIAlign per stage: the same crops feed the head and, in stereo, s_i
                 refine_crops = model.roi_crops(feat, boxes, inp, "refine")
                 rpn_crops = model.roi_crops(rpn_map, boxes, inp, "rpn")
-                cls, box, ori = model.refine(model.fuse_crops(*refine_crops, "refine"))
+                cls, box, ori = model.run_head(model.refine, model.fuse_crops(*refine_crops, "refine"))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
-                logits, _ = model.rpn(model.fuse_crops(*rpn_crops, "rpn"))
+                logits, _ = model.run_head(model.rpn, model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()
                 refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation)
                 dz_after[k].append(np.abs(refined[:, 2] - gt[:, 2]))

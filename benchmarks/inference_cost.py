@@ -4,9 +4,11 @@ Usage:
     python benchmarks/inference_cost.py --data ROOT [--split val] [--frames 20]
         [--checkpoint RUN/final.pt | --preset cpu --mode stereo]
 
-``--breakdown`` also times each step of ``TLNet.predict`` separately (anchors and the
-objectness filter, RPN RoIAlign, RPN head, decoding + NMS, refinement RoIAlign, refinement
-head + decoding + final NMS), to show where the time outside the backbone goes.
+``--breakdown`` also times each step of ``TLNet.predict`` (its named parts: backbone,
+anchors and the objectness filter, RPN RoIAlign, RPN head, decoding + NMS, refinement
+RoIAlign, refinement head + decoding + final NMS), to show where the time outside the
+backbone goes. ``--precision`` runs the model in fp32 / bf16 instead of the checkpoint's
+(or preset's) ``train.precision``.
 
 With --checkpoint the trained model is timed (its objectness map decides how many
 anchors reach the RPN); without it a freshly initialised model of the preset is timed,
@@ -25,8 +27,8 @@ import torch
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
-from tlnet.model.anchors import bev_extents, decode_refine, to_axis_aligned
 from tlnet.model.detector import TLNet, make_input
+from tlnet.timing import PartTimer
 
 
 def main() -> None:
@@ -37,15 +39,18 @@ def main() -> None:
     ap.add_argument("--checkpoint")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--mode", default="stereo", choices=("mono", "stereo"))
+    ap.add_argument("--precision", default=None, help="fp32 | bf16 | fp16 (default: the checkpoint's or preset's)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--breakdown", action="store_true", help="time each step of predict separately")
     args = ap.parse_args()
     if args.checkpoint:
-        model, cfg = load_model(args.checkpoint, "cpu")
+        model, cfg = load_model(args.checkpoint, "cpu",
+                                [f"train.precision={args.precision}"] if args.precision else ())
     else:
         cfg = make_config(args.preset, args.overrides, mode=args.mode)
         torch.manual_seed(0)
         model = TLNet(cfg.model).eval()
+        model.set_precision(args.precision or cfg.train.precision, cfg.train.channels_last)
     ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo", with_labels=False)
     frames = [ds[i] for i in range(min(args.frames, len(ds)))]
     inputs = [make_input(f, cfg.model) for f in frames]
@@ -54,13 +59,13 @@ def main() -> None:
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
           f"torch {torch.__version__}")
-    print(f"preset {cfg.preset}, mode {cfg.model.mode}, input {cfg.model.image_width}x{cfg.model.image_height}, "
-          f"{len(inputs)} frames, mean anchors into the RPN {np.mean(anchors):.0f}")
+    print(f"preset {cfg.preset}, mode {cfg.model.mode}, precision {model.precision}, input "
+          f"{cfg.model.image_width}x{cfg.model.image_height}, {len(inputs)} frames, mean anchors into the RPN "
+          f"{np.mean(anchors):.0f}")
     print(f"inference {tot * 1000:.1f} ms/frame, backbone forward {bb * 1000:.1f} ms, "
           f"outside the backbone {100 * (tot - bb) / tot:.1f}%")
     if args.breakdown:
-        with torch.inference_mode():
-            parts = breakdown(model, inputs)
+        parts = breakdown(model, inputs)
         print("| step | ms / frame | share |\n|---|---|---|")
         whole = sum(parts.values())
         for name, sec in parts.items():
@@ -68,14 +73,15 @@ def main() -> None:
 
 
 def time_frames(model, inputs) -> tuple:
-    """Per frame: seconds of ``model.predict``, seconds of the backbone forward alone (timed
-    just before on the same input), and predict's output. One warm-up call first."""
+    """Per frame: seconds of ``model.predict``, seconds of the backbone (``model.features``,
+    in the model's precision) timed just before on the same input, and predict's output.
+    One warm-up call first."""
     total, backbone, outs = [], [], []
     with torch.inference_mode():
         model.predict(inputs[0])
         for inp in inputs:
             t0 = time.perf_counter()
-            model.backbone(inp.images)
+            model.features(inp)
             t1 = time.perf_counter()
             outs.append(model.predict(inp))
             t2 = time.perf_counter()
@@ -85,36 +91,17 @@ def time_frames(model, inputs) -> tuple:
 
 
 def breakdown(model, inputs) -> dict:
-    """Mean seconds per frame of each step of ``model.predict`` (same order, same calls)."""
-    from torchvision.ops import nms
-
-    cfg = model.cfg
-    names = ("backbone", "objectness + anchor filter", "RPN RoIAlign (+ fusion)", "RPN head",
-             "RPN decoding + NMS + top K", "refinement RoIAlign (+ fusion)", "refinement head + decoding + NMS")
-    acc = dict.fromkeys(names, 0.0)
-    for inp in inputs:
-        t = [time.perf_counter()]
-        pool5, feat = model.backbone(inp.images)
-        t.append(time.perf_counter())
-        prob = torch.softmax(model.objectness(pool5[:1]), 1)[0, 1].numpy()
-        anchors = model.select_anchors(prob, inp)
-        t.append(time.perf_counter())
-        crops = model.roi_features(model.bottleneck(feat), anchors, inp, "rpn")
-        t.append(time.perf_counter())
-        logits, deltas = model.rpn(crops)
-        t.append(time.perf_counter())
-        props, _ = model.proposals(anchors, logits, deltas)
-        t.append(time.perf_counter())
-        crops = model.roi_features(feat, props, inp, "refine")
-        t.append(time.perf_counter())
-        cls, box, ori = model.refine(crops)
-        scores = torch.softmax(cls.float(), 1)[:, 1]
-        boxes = decode_refine(props, torch.cat([box, ori], 1).double().numpy(), cfg.orientation)
-        nms(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou)
-        t.append(time.perf_counter())
-        for name, a, b in zip(names, t[:-1], t[1:]):
-            acc[name] += (b - a) / len(inputs)
-    return acc
+    """Mean seconds per frame of each named part of ``model.predict`` (tlnet.timing)."""
+    timer = PartTimer(model.device)
+    with torch.inference_mode():
+        model.predict(inputs[0])
+        model.timer = timer
+        try:
+            for inp in inputs:
+                model.predict(inp)
+        finally:
+            model.timer = None
+    return {name: sec / len(inputs) for name, sec in timer.seconds.items()}
 
 
 if __name__ == "__main__":

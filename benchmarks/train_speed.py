@@ -1,14 +1,22 @@
-"""Training speed per stage, and the projected wall time of a preset's whole schedule.
+"""Training speed per stage, the projected wall time of a schedule, and inference cost.
 
 Usage:
-    python benchmarks/train_speed.py --data ROOT [--preset cpu] [--mode stereo] [--iterations 60]
-        [--set key=value ...]
+    python benchmarks/train_speed.py --data ROOT [--preset cpu] [--modes mono,stereo]
+        [--compare fp32,bf16] [--sizes 416x128,832x256] [--iterations 60] [--breakdown]
+        [--infer-frames 20] [--set key=value ...]
 
-Times ``--iterations`` optimiser steps of each stage (objectness; + RPN; + refinement;
-SGD costs the same as refinement) on frames of the training split, after a few warm-up
-steps, and multiplies by the preset's ``train.stage_iters``. Weights start from scratch,
-so the anchor count (objectness filter, capped at ``model.max_anchors``) is the untrained
-worst case. Run it on a quiet machine.
+For every input size, mode and precision (``--compare``; default: the preset's own
+``train.precision``), one run of this script times ``--iterations`` optimiser steps of
+each stage (objectness; + RPN; + refinement; SGD) on frames of the training split,
+after a few warm-up steps, and multiplies by the preset's ``train.stage_iters``; then
+``model.predict`` on ``--infer-frames`` frames of the val split (ms per frame, and the
+share spent outside the backbone). Weights start from scratch, so the anchor count
+(objectness filter, capped at ``model.max_anchors``) is the untrained worst case.
+Frames are preprocessed before timing: this measures the step, not PNG decoding (which
+``tlnet train`` does in a DataLoader worker). Run it on a quiet machine.
+
+``--breakdown`` also prints where a refinement-stage step and a prediction spend their
+time (the detector's named parts, plus backward and the optimiser step).
 """
 
 from __future__ import annotations
@@ -23,48 +31,135 @@ import torch
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.model.detector import TLNet, make_input
+from tlnet.timing import PartTimer
 from tlnet.training import make_optimizer
+
+STAGES = ("objectness", "+rpn", "+refinement", "sgd")
+
+
+def time_training(model, cfg, inputs, iterations: int, timer: PartTimer | None = None) -> list:
+    """Mean seconds per optimiser step of stages 1-4 (3 warm-up steps each); with ``timer``
+    the refinement stage's parts are accumulated into it."""
+    rng = np.random.default_rng(0)
+    per_stage = []
+    for stage in (1, 2, 3, 4):
+        opt = make_optimizer(model, cfg, stage)
+        times = []
+        for k in range(iterations + 3):
+            inp = inputs[k % len(inputs)]
+            if cfg.train.flip and k % 2:
+                inp = inp.flip()
+            measured = timer is not None and stage == 3 and k >= 3
+            model.timer = timer if measured else None
+            part = timer if measured else (lambda name: _Null())
+            t = time.perf_counter()
+            loss = sum(model.forward_train(inp, min(stage, 3), rng).values())
+            with part("backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+            with part("optimiser step"):
+                opt.step()
+            times.append(time.perf_counter() - t)
+        model.timer = None
+        per_stage.append(float(np.mean(times[3:])))
+    return per_stage
+
+
+class _Null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def time_inference(model, inputs, timer: PartTimer) -> tuple:
+    """(ms per frame, ms of the backbone part) of ``model.predict``, one warm-up frame."""
+    model.eval()
+    with torch.inference_mode():
+        model.predict(inputs[0])
+        timer.reset()
+        model.timer = timer
+        t = time.perf_counter()
+        for inp in inputs:
+            model.predict(inp)
+        total = (time.perf_counter() - t) / len(inputs)
+        model.timer = None
+    model.train()
+    return 1000 * total, 1000 * timer.seconds["backbone"] / len(inputs)
+
+
+def print_parts(title: str, timer: PartTimer, steps: int) -> None:
+    whole = sum(timer.seconds.values())
+    print(f"\n{title}\n\n| part | ms | share |\n|---|---|---|")
+    for name, sec in timer.seconds.items():
+        print(f"| {name} | {1000 * sec / steps:.1f} | {100 * sec / whole:.1f} % |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--split", default="train")
+    ap.add_argument("--val-split", default="val")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--mode", default="stereo", choices=("mono", "stereo"))
+    ap.add_argument("--modes", default="stereo", help="comma-separated: mono,stereo")
+    ap.add_argument("--mode", dest="modes", help=argparse.SUPPRESS)
+    ap.add_argument("--compare", default=None, help="comma-separated precisions, e.g. fp32,bf16")
+    ap.add_argument("--sizes", default=None, help="comma-separated WxH inputs, e.g. 416x128,832x256")
     ap.add_argument("--iterations", type=int, default=60)
+    ap.add_argument("--infer-frames", type=int, default=20, help="0: no inference timing")
+    ap.add_argument("--breakdown", action="store_true")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
-    cfg = make_config(args.preset, args.overrides, mode=args.mode)
-    if cfg.train.threads:
-        torch.set_num_threads(cfg.train.threads)
-    ds = KittiDataset(args.data, args.split, stereo=args.mode == "stereo")
-    inputs = [make_input(ds[i], cfg.model) for i in range(min(len(ds), args.iterations))]
-    torch.manual_seed(0)
-    model = TLNet(cfg.model).train()
-    rng = np.random.default_rng(0)
-    per_stage = []
-    for stage in (1, 2, 3, 4):
-        opt = make_optimizer(model, cfg, stage)
-        times = []
-        for k in range(args.iterations + 3):
-            inp = inputs[k % len(inputs)]
-            if cfg.train.flip and k % 2:
-                inp = inp.flip()
-            t = time.perf_counter()
-            loss = sum(model.forward_train(inp, min(stage, 3), rng).values())
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            times.append(time.perf_counter() - t)
-        per_stage.append(float(np.mean(times[3:])))
-    total = sum(n * s for n, s in zip(cfg.train.stage_iters, per_stage))
+    base = make_config(args.preset, args.overrides)
+    precisions = args.compare.split(",") if args.compare else [base.train.precision]
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")] if args.sizes else \
+        [(base.model.image_width, base.model.image_height)]
+    if base.train.threads:
+        torch.set_num_threads(base.train.threads)
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
-          f"torch {torch.__version__}")
-    print(f"preset {cfg.preset}, mode {args.mode}, schedule {cfg.train.stage_iters}")
-    for name, n, s in zip(("objectness", "+rpn", "+refinement", "sgd"), cfg.train.stage_iters, per_stage):
-        print(f"  {name:12s} {s * 1000:7.1f} ms/it x {n:6d} = {n * s / 60:6.1f} min")
-    print(f"projected schedule: {total / 60:.1f} min ({sum(cfg.train.stage_iters) / total:.2f} it/s on average)")
+          f"torch {torch.__version__}; preset {args.preset}, schedule {base.train.stage_iters}, "
+          f"{args.iterations} timed steps per stage")
+    rows = []
+    for width, height in sizes:
+        for mode in args.modes.split(","):
+            cfg = make_config(args.preset, args.overrides + [f"model.image_width={width}",
+                                                             f"model.image_height={height}"], mode=mode)
+            stereo = mode == "stereo"
+            ds = KittiDataset(args.data, args.split, stereo=stereo)
+            inputs = [make_input(ds[i], cfg.model) for i in range(min(len(ds), args.iterations))]
+            infer_inputs = []
+            if args.infer_frames:
+                vds = KittiDataset(args.data, args.val_split, stereo=stereo, with_labels=False)
+                infer_inputs = [make_input(vds[i], cfg.model) for i in range(min(len(vds), args.infer_frames))]
+            for prec in precisions:
+                torch.manual_seed(0)
+                model = TLNet(cfg.model).train()
+                ran = model.set_precision(prec, cfg.train.channels_last)
+                timer = PartTimer() if args.breakdown else None
+                per_stage = time_training(model, cfg, inputs, args.iterations, timer)
+                total = sum(n * s for n, s in zip(cfg.train.stage_iters, per_stage))
+                row = {"input": f"{width}x{height}", "mode": mode, "precision": ran, "stages": per_stage,
+                       "minutes": total / 60}
+                if infer_inputs:
+                    itimer = PartTimer()
+                    row["infer_ms"], row["backbone_ms"] = time_inference(model, infer_inputs, itimer)
+                rows.append(row)
+                label = f"{width}x{height} {mode} {ran}"
+                print(f"\n{label}: " + ", ".join(f"{name} {s * 1000:.1f} ms/it" for name, s in zip(STAGES, per_stage))
+                      + f"; projected schedule {total / 60:.1f} min", flush=True)
+                if timer is not None:
+                    print_parts(f"{label}: refinement-stage training step, ms per step", timer, args.iterations)
+                    if infer_inputs:
+                        print_parts(f"{label}: inference, ms per frame", itimer, len(infer_inputs))
+    print("\n| input | mode | precision | " + " | ".join(f"{s} ms/it" for s in STAGES)
+          + " | projected schedule | inference ms/frame | outside the backbone |")
+    print("|---" * 9 + "|")
+    for r in rows:
+        infer = (f"{r['infer_ms']:.1f} | {100 * (1 - r['backbone_ms'] / r['infer_ms']):.0f} %"
+                 if "infer_ms" in r else "- | -")
+        print(f"| {r['input']} | {r['mode']} | {r['precision']} | "
+              + " | ".join(f"{1000 * s:.1f}" for s in r["stages"]) + f" | {r['minutes']:.1f} min | {infer} |")
 
 
 if __name__ == "__main__":

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 from .errors import TLNetError
 
+PRECISIONS = ("fp32", "bf16", "fp16")  # train.precision (tlnet.model.precision)
+
 
 @dataclass
 class ModelConfig:
@@ -104,6 +106,12 @@ class TrainConfig:
     skip_empty: bool = True  # skip frames without ground-truth objects of the classes (official)
     device: str = "auto"  # "auto": CUDA when present
     threads: int = 0  # torch CPU threads, 0: default
+    # "fp32" | "bf16" | "fp16": the CNN and heads under autocast (tlnet.model.precision);
+    # falls back to fp32 with a notice where the device has no fast path. Weights and
+    # checkpoints stay float32. Also used by validation, `tlnet infer` and `tlnet detect`.
+    precision: str = "bf16"
+    channels_last: bool = True  # NHWC convolutions (faster with oneDNN and cuDNN)
+    workers: int = 1  # DataLoader processes decoding and resizing frames ahead of the step; 0: in the step
 
 
 @dataclass
@@ -181,6 +189,8 @@ def _tiny() -> Config:
     c.train.checkpoint_every = 4
     c.train.log_every = 1
     c.train.val_frames = 4
+    c.train.precision = "fp32"  # tests compare against float64 references; bf16 has its own tests
+    c.train.workers = 0
     return c
 
 
@@ -275,31 +285,39 @@ def validate(cfg: Config) -> None:
         raise TLNetError("model.widths and model.convs_per_block need 5 entries (conv1..conv5)")
     if m.image_height % 32 or m.image_width % 32:
         raise TLNetError(f"model.image_height/width must be multiples of 32, got {m.image_height}x{m.image_width}")
+    if cfg.train.precision not in PRECISIONS:
+        raise TLNetError(f"train.precision must be one of {', '.join(PRECISIONS)}, got '{cfg.train.precision}'")
+    if cfg.train.workers < 0:
+        raise TLNetError(f"train.workers must be >= 0, got {cfg.train.workers}")
     if len(cfg.train.stage_iters) != 4:
         raise TLNetError("train.stage_iters needs 4 entries (objectness, rpn, refinement, sgd)")
 
 
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
 # trained with this value (not with today's default).
-LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw"}, "train": {"flip": 0.0}}
+LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw"},
+                 "train": {"flip": 0.0, "precision": "fp32"}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
 INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
                   "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold")
+# Run settings that inference honours too: the numeric precision and the memory layout.
+INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 
 
 def check_inference_overrides(overrides) -> None:
-    """Refuse any override that is not ``model.KEY=value`` of :data:`INFERENCE_KEYS`."""
+    """Refuse any override that is not ``model.KEY=value`` of :data:`INFERENCE_KEYS` or
+    ``train.KEY=value`` of :data:`INFERENCE_TRAIN_KEYS`."""
+    allowed = [f"model.{k}" for k in INFERENCE_KEYS] + [f"train.{k}" for k in INFERENCE_TRAIN_KEYS]
     for item in overrides:
         key = item.split("=", 1)[0].strip()
-        if key not in {f"model.{k}" for k in INFERENCE_KEYS}:
-            raise TLNetError(f"'{key}' cannot change at inference; only these settings can: "
-                             f"{', '.join('model.' + k for k in INFERENCE_KEYS)}")
+        if key not in allowed:
+            raise TLNetError(f"'{key}' cannot change at inference; only these settings can: {', '.join(allowed)}")
 
 
 def apply_inference_overrides(cfg: Config, overrides) -> None:
-    """Apply ``model.KEY=value`` overrides of :data:`INFERENCE_KEYS` to a checkpoint's config."""
+    """Apply inference-only overrides (:func:`check_inference_overrides`) to a checkpoint's config."""
     check_inference_overrides(overrides)
     if not overrides:
         return  # a checkpoint's own config is taken as it was saved

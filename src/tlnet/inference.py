@@ -26,7 +26,9 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
     """(model in eval mode, Config) from a training checkpoint (mono or stereo).
 
     ``overrides``: ``model.KEY=value`` items for inference-only keys (thresholds, caps,
-    NMS), see :data:`tlnet.config.INFERENCE_KEYS`.
+    NMS), see :data:`tlnet.config.INFERENCE_KEYS`, and ``train.precision`` /
+    ``train.channels_last``. The model runs in the checkpoint's ``train.precision`` (fp32
+    for checkpoints written before the setting existed) unless overridden.
     """
     from .training import load_checkpoint_file, resolve_device
 
@@ -37,6 +39,7 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
     model = TLNet(cfg.model)
     model.load_state_dict(_compatible_state(model, state["model"]))
     model.to(resolve_device(device)).eval()
+    model.set_precision(cfg.train.precision, cfg.train.channels_last)
     return model, cfg
 
 

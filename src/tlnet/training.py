@@ -26,6 +26,7 @@ import torch
 from .config import Config, apply_override, config_from_dict, validate
 from .data.dataset import KittiDataset
 from .errors import TLNetError
+from .model import precision as amp
 from .model.detector import TLNet, make_input
 
 STAGE_NAMES = ("objectness", "rpn", "refinement", "sgd")
@@ -63,8 +64,9 @@ def make_optimizer(model, cfg: Config, stage: int):
     return torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay, foreach=True)
 
 
-def save_checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, extra=None) -> None:
-    """Write a checkpoint atomically (temporary file + rename)."""
+def save_checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, extra=None, scaler=None) -> None:
+    """Write a checkpoint atomically (temporary file + rename). Weights are float32 whatever
+    ``train.precision`` (autocast never changes the stored parameters)."""
     state = {
         "format": "tlnet-checkpoint-1",
         "mode": cfg.model.mode,
@@ -76,6 +78,7 @@ def save_checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, e
         "torch_rng": torch.get_rng_state(),
         "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
         "extra": extra or {},
+        "grad_scaler": scaler.state_dict() if scaler is not None else None,
     }
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     torch.save(state, tmp)
@@ -100,22 +103,76 @@ class FrameCache:
 
     def __init__(self, ds: KittiDataset, cfg, max_pixels=256 * 832):
         self.ds, self.cfg = ds, cfg
-        self.keep = cfg.image_height * cfg.image_width <= max_pixels
+        self.keep = max_pixels is None or cfg.image_height * cfg.image_width <= max_pixels
         self.items = {}
 
     def __getitem__(self, index):
         if index in self.items:
             return self.items[index]
-        inp = make_input(self.ds[index], self.cfg)
+        return self.put(index, make_input(self.ds[index], self.cfg))
+
+    def put(self, index, inp):
         if self.keep:
             self.items[index] = inp
         return inp
 
 
+class _Decode(torch.utils.data.Dataset):
+    """DataLoader side of :func:`frame_stream`: a job (iteration, frame index, load) gives
+    (iteration, frame index, FrameInput or None or the TLNetError it raised)."""
+
+    def __init__(self, ds: KittiDataset, cfg):
+        self.ds, self.cfg = ds, cfg
+
+    def __len__(self):  # jobs come from the sampler; the length is never used for indexing
+        return len(self.ds)
+
+    def __getitem__(self, job):
+        it, index, load = job
+        if not load:
+            return it, index, None
+        try:
+            return it, index, make_input(self.ds[index], self.cfg)
+        except TLNetError as exc:  # re-raised in the training process as the one-line error it is
+            return it, index, exc
+
+
+def _first(batch):
+    return batch
+
+
+def frame_stream(cache: FrameCache, jobs: list, workers: int):
+    """Yield (iteration, FrameInput) for ``jobs`` = [(iteration, frame index), ...] in order.
+
+    With ``workers`` > 0, PNG decoding and resizing run in DataLoader processes a few
+    frames ahead of the step; a frame the cache already holds (or will hold by the time
+    its turn comes) is not decoded again. Order and content are those of ``workers=0``.
+    """
+    if workers == 0 or not jobs:
+        for it, index in jobs:
+            yield it, cache[index]
+        return
+    seen = set(cache.items)
+    plan = []
+    for it, index in jobs:
+        plan.append((it, index, not (cache.keep and index in seen)))
+        seen.add(index)
+    loader = torch.utils.data.DataLoader(_Decode(cache.ds, cache.cfg), batch_size=None, sampler=plan,
+                                         num_workers=workers, prefetch_factor=4, collate_fn=_first)
+    for it, index, inp in loader:
+        if isinstance(inp, TLNetError):
+            raise inp
+        yield it, (cache.items[index] if inp is None else cache.put(index, inp))
+
+
 def _log_row(path: Path, row: dict) -> None:
     new = not path.exists()
+    fields = list(row)
+    if not new:  # a run resumed by an older version keeps its file's columns
+        with open(path, newline="") as fh:
+            fields = next(csv.reader(fh), None) or fields
     with open(path, "a", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(row))
+        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         if new:
             w.writeheader()
         w.writerow(row)
@@ -168,6 +225,8 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])
         (out / "config.json").write_text(cfg.to_json())
     model = TLNet(cfg.model).to(device)
+    model.set_precision(cfg.train.precision, cfg.train.channels_last)
+    scaler = amp.grad_scaler(model.precision, device)
     total = int(sum(cfg.train.stage_iters))
     start = 0
     optimizer = make_optimizer(model, cfg, 1)
@@ -177,6 +236,8 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         optimizer = make_optimizer(model, cfg, stage_of(start, cfg.train.stage_iters) if start < total else 4)
         if type(optimizer).__name__ == state["optimizer_kind"]:
             optimizer.load_state_dict(state["optimizer"])
+        if scaler is not None and state.get("grad_scaler"):
+            scaler.load_state_dict(state["grad_scaler"])
         torch.set_rng_state(state["torch_rng"])
         if state["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
@@ -189,17 +250,21 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     stop = total if max_iterations is None else min(total, start + max_iterations)
     model.train()
     smoothed = {}
+    skipped = 0  # fp16 steps the GradScaler skipped (inf/NaN gradients)
     t0 = time.time()
     bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
                disable=not progress, dynamic_ncols=True)
     val_rows = []
-    for it in bar:
+
+    def frame_index(it):
+        epoch, pos = divmod(it, len(eligible))
+        return eligible[np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))[pos]]
+
+    frames = frame_stream(cache, [(it, frame_index(it)) for it in range(start, stop)], cfg.train.workers)
+    for it, inp in zip(bar, (inp for _, inp in frames)):
         stage = stage_of(it, cfg.train.stage_iters)
         if stage == 4 and not isinstance(optimizer, torch.optim.SGD):
             optimizer = make_optimizer(model, cfg, 4)
-        epoch, pos = divmod(it, len(eligible))
-        order = np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))
-        inp = cache[eligible[order[pos]]]
         rng = np.random.default_rng([cfg.train.seed, 1_000_003, it])
         if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
             inp = inp.flip()
@@ -209,35 +274,48 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
             raise TLNetError(f"loss became {float(loss)} at iteration {it} (frame {inp.frame_id}); "
                              "lower train.lr or check the data", out)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        if scaler is None:
+            loss.backward()
+        else:
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)  # clip (below) and the skip test see the true gradients
         if cfg.train.grad_clip > 0:
             for p in model.parameters():
                 if p.grad is not None:
                     torch.nn.utils.clip_grad_norm_(p, cfg.train.grad_clip)
-        optimizer.step()
+        if scaler is None:
+            optimizer.step()
+        else:
+            scale = scaler.get_scale()
+            scaler.step(optimizer)
+            scaler.update()
+            skipped += int(scaler.get_scale() < scale)  # the scale only drops on a skipped step
         for k, v in losses.items():
             v = float(v.detach())
             smoothed[k] = 0.9 * smoothed.get(k, v) + 0.1 * v
         done = it + 1
         if done % cfg.train.log_every == 0 or done == stop:
-            bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in smoothed.items()}})
+            bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in smoothed.items()},
+                             **({"skipped": skipped} if scaler is not None else {})})
             _log_row(out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
                                            **{k: f"{float(losses.get(k, torch.zeros(())).detach()):.5f}" for k in (
                                                "objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box",
-                                               "refine_ori")}})
+                                               "refine_ori")},
+                                           "precision": model.precision, "skipped_steps": skipped})
         if done % cfg.train.checkpoint_every == 0 or done == stop:
-            save_checkpoint(last, model, optimizer, cfg, done)
+            save_checkpoint(last, model, optimizer, cfg, done, scaler=scaler)
         if val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < total and stage >= 3:
             val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
             model.train()
     bar.close()
     seconds = time.time() - t0
     if stop == total:
-        save_checkpoint(out / "final.pt", model, optimizer, cfg, total)
+        save_checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler=scaler)
         if val_split:
             val_rows.append(_validate(model, cfg, data_root, val_split, out, total))
     return {"iterations": stop - start, "seconds": seconds, "iterations_per_second": (stop - start) / max(seconds, 1e-9),
-            "losses": smoothed, "val": val_rows, "config": cfg}
+            "losses": smoothed, "val": val_rows, "config": cfg, "precision": model.precision,
+            "skipped_steps": skipped}
 
 
 def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: int) -> dict:

@@ -122,7 +122,7 @@ def save_coherence_figure(path, model, inp, channels: int = 6) -> dict:
     if len(box) == 0:
         raise ValueError("no proposal on this frame")
     with torch.no_grad():
-        _, feat = model.backbone(inp.images.to(model.device))
+        _, feat, _ = model.features(inp)
         # the crops (on the grid) on which the model measures s_i for refinement: the figure
         # shows the scores the model uses
         left, right = model.roi_crops(feat, box, inp, "refine")

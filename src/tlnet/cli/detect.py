@@ -20,6 +20,9 @@ def register(sub) -> None:
     p.add_argument("--min-score", type=float, default=0.3,
                    help="draw detections scoring at least this (all are written to the .txt; default 0.3)")
     p.add_argument("--device", default="auto")
+    p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default=None,
+                   help="numeric precision of the network (default: the checkpoint's train.precision; fp32 where "
+                        "the device has no fast path for it)")
     p.set_defaults(func=run)
 
 
@@ -38,7 +41,7 @@ def run(args) -> int:
         if ckpt is None:
             raise TLNetError("no --checkpoint given and no demo model found; run `tlnet demo` first "
                              "(it trains one in a few minutes) or pass --checkpoint RUN/final.pt")
-    model, cfg = load_model(ckpt, args.device)
+    model, cfg = load_model(ckpt, args.device, [f"train.precision={args.precision}"] if args.precision else ())
     calib = read_calib(args.calib)
     left = load_image(args.left)
     right = P3 = None

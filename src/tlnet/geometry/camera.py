@@ -127,6 +127,58 @@ def project_box3d_to_2d(boxes, P, image_size=None):
     return clipped, trunc
 
 
+def project_box3d_to_2d_torch(boxes, cams, image_size):
+    """:func:`project_box3d_to_2d` (clipped boxes only) of a torch tensor of boxes into one or
+    more cameras, on the tensor's device.
+
+    The detector projects every anchor of a frame into both views at each step (tens of
+    thousands of boxes), which numpy does in tens of milliseconds and torch in a few. The
+    result equals the numpy function's: boxes whose 8 corners lie in front of the near
+    plane (all anchors but the nearest) are projected here; the few that cross it are
+    handed to the numpy function, which clips them against the plane.
+
+    Args:
+        boxes: (N, 7) float64 tensor.
+        cams: a (3, 4) projection, or a sequence of V of them.
+        image_size: (width, height) to clip to.
+
+    Returns:
+        (N, 4) float64 tensor (x1, y1, x2, y2) for one projection, (V, N, 4) for a
+        sequence; NaN for boxes entirely behind the camera.
+    """
+    import torch
+
+    from .boxes import _CORNER_A, _CORNER_B, _CORNER_Y
+
+    single = np.ndim(cams) == 2 and not isinstance(cams, (list, tuple))
+    cams = [cams] if single else list(cams)
+    b = boxes.to(torch.float64)
+    n, dev = b.shape[0], b.device
+    if n == 0:
+        out = b.new_zeros((len(cams), 0, 4))
+        return out[0] if single else out
+    ca, cb, cy_ = (torch.as_tensor(c, dtype=torch.float64, device=dev) for c in (_CORNER_A, _CORNER_B, _CORNER_Y))
+    x, y, z, h, w, l, ry = b.unbind(1)
+    cos, sin = torch.cos(ry)[:, None], torch.sin(ry)[:, None]
+    a, c = ca * l[:, None], cb * w[:, None]
+    corners = torch.stack([x[:, None] + a * cos + c * sin, y[:, None] + cy_ * h[:, None],
+                           z[:, None] - a * sin + c * cos], dim=-1)  # (N, 8, 3), box3d_corners' order
+    P = torch.as_tensor(np.stack([np.asarray(p, dtype=np.float64) for p in cams]), device=dev)  # (V, 3, 4)
+    hom = torch.einsum("nkj,vij->vnki", corners, P[:, :, :3]) + P[:, None, None, :, 3]  # (V, N, 8, 3)
+    uv = hom[..., :2] / hom[..., 2:3]
+    box = torch.cat([uv.amin(dim=2), uv.amax(dim=2)], dim=2)  # (V, N, 4)
+    cut = ~(corners[..., 2] >= NEAR_Z).all(dim=1)
+    if bool(cut.any()):
+        idx = torch.nonzero(cut).flatten()
+        near = b[idx].cpu().numpy()
+        for v, p in enumerate(cams):
+            box[v, idx] = torch.from_numpy(project_box3d_to_2d(near, p)[0]).to(dev)
+    width, height = image_size
+    lim = torch.tensor([width - 1, height - 1, width - 1, height - 1], dtype=torch.float64, device=dev)
+    box = torch.minimum(box.clamp_min(0), lim)  # NaN stays NaN, as np.clip
+    return box[0] if single else box
+
+
 def mirror_projection(P, image_width: int) -> np.ndarray:
     """Projection of the mirrored world (x -> -x) into the horizontally flipped image.
 

@@ -41,8 +41,10 @@ def coherence_scores(left: torch.Tensor, right: torch.Tensor, variant: str = "co
     Returns:
         (K, C) scores in [-1, 1] ([0, 1] for non-negative features or "official").
     """
-    a = left.flatten(2)
-    b = right.flatten(2)
+    # at least float32 whatever the network's precision: the score's small differences carry depth
+    wide = (torch.float32, torch.float64)
+    a = left.flatten(2) if left.dtype in wide else left.flatten(2).float()
+    b = right.flatten(2) if right.dtype in wide else right.flatten(2).float()
     if variant == "official":
         a = a - a.mean(dim=2, keepdim=True)
         b = b - b.mean(dim=2, keepdim=True)

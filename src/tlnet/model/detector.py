@@ -6,12 +6,17 @@ backbone (one batch of 2), crops every anchor/proposal RoI from both views (proj
 with P2 and P3) and fuses each pair with :func:`tlnet.model.coherence.fuse` before the
 heads. Everything else — targets, losses, decoding — is shared.
 
-Geometry and target assignment run in numpy (float64) on the CPU; only the CNN and
-the heads run on the model's device.
+Geometry and target assignment run in numpy (float64) on the CPU, except the projection
+of the anchors into the views (torch, float64, on the model's device: tens of thousands
+of boxes a frame). The CNN and the heads run on the model's device in the precision set
+by :meth:`TLNet.set_precision` (:mod:`tlnet.model.precision`); RoIAlign, the coherence
+s_i and the losses stay float32.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +26,10 @@ from torch import nn
 from torchvision.ops import nms, roi_align
 
 from ..config import ModelConfig
-from ..geometry import mirror_boxes, mirror_plane, mirror_projection, project_box3d_to_2d
+from ..geometry import (
+    mirror_boxes, mirror_plane, mirror_projection, project_box3d_to_2d, project_box3d_to_2d_torch,
+)
+from . import precision as amp
 from .anchors import (
     anchor_grid, bev_extents, centre_cells, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors,
     from_axis_aligned, iou_bev_axis_aligned, objectness_targets, to_axis_aligned,
@@ -167,6 +175,50 @@ class TLNet(nn.Module):
             nn.init.xavier_uniform_(m.weight)
             nn.init.zeros_(m.bias)
         self.grid = anchor_grid(cfg.anchor_stride, cfg.anchor_depth, cfg.anchor_lateral)
+        self.precision = "fp32"  # set_precision changes it; weights stay float32 whatever it is
+        self.channels_last = False
+        self.timer = None  # a tlnet.timing.PartTimer: time each part of a step (benchmarks)
+        self._pools = OrderedDict()  # anchor pools of recent (camera, plane) keys
+
+    def set_precision(self, precision: str = "fp32", channels_last: bool = True, notice: bool = True) -> str:
+        """Run the network in ``precision`` (fp32 | bf16 | fp16) on the model's current device,
+        falling back to fp32 where that device has no fast path; ``channels_last`` stores the
+        convolution weights and feeds the images in NHWC, which oneDNN and cuDNN run faster.
+        Call after moving the model to its device. Returns the precision that will run."""
+        self.precision = amp.resolve(precision, self.device, notice)
+        self.channels_last = bool(channels_last)
+        self.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        return self.precision
+
+    def _part(self, name: str):
+        return nullcontext() if self.timer is None else self.timer(name)
+
+    def _amp(self):
+        return amp.autocast(self.precision, self.device)
+
+    def run_head(self, head, x: torch.Tensor) -> tuple:
+        """A head's outputs as float32, the head itself run in the model's precision."""
+        with self._amp():
+            out = head(x)
+        return tuple(o.float() for o in out)
+
+    def features(self, inp: FrameInput) -> tuple:
+        """The CNN on a frame: (pool5, feature map, objectness logits (1, 2, H/32, W/32) float32).
+
+        In stereo the left and right images are one batch of 2 (index 0 left, 1 right)."""
+        images = inp.images.to(self.device, non_blocking=True)
+        if self.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        with self._amp():
+            pool5, feat = self.backbone(images)
+            logits = self.objectness(pool5[:1])
+        return pool5, feat, logits.float()
+
+    def rpn_map(self, feat: torch.Tensor) -> torch.Tensor:
+        """The 1x1 bottleneck the RPN crops from, computed in the model's precision and returned
+        as the float32 NCHW map RoIAlign reads."""
+        with self._amp():
+            return self.bottleneck(feat).float().contiguous()
 
     @property
     def device(self):
@@ -178,23 +230,28 @@ class TLNet(nn.Module):
 
     # ------------------------------------------------------------------ RoIs
 
-    def _rois(self, boxes: np.ndarray, P: np.ndarray, image_size, batch_index: int) -> torch.Tensor:
-        """(N, 5) RoIs (batch index, x1, y1, x2, y2) in input pixels of the boxes projected with P."""
-        b2d, _ = project_box3d_to_2d(boxes, P, image_size)
-        sx, sy = self.input_size[0] / image_size[0], self.input_size[1] / image_size[1]
-        b2d = np.nan_to_num(b2d) * [sx, sy, sx, sy]
-        rois = np.concatenate([np.full((len(b2d), 1), float(batch_index)), b2d], axis=1)
-        return torch.from_numpy(rois).float().to(self.device)
+    def project_rois(self, boxes: np.ndarray, inp: FrameInput) -> torch.Tensor:
+        """(V, N, 5) RoIs (batch index, x1, y1, x2, y2) in input pixels of 3D boxes projected
+        into each view (V = 1 mono, 2 stereo: P2 into the left map at batch index 0, P3 into
+        the right one at 1), float32 on the model's device."""
+        cams = [inp.P2, inp.P3] if self.stereo else [inp.P2]
+        sx, sy = self.input_size[0] / inp.image_size[0], self.input_size[1] / inp.image_size[1]
+        scale = torch.tensor([sx, sy, sx, sy], dtype=torch.float64, device=self.device)
+        b = torch.as_tensor(np.asarray(boxes, dtype=np.float64).reshape(-1, 7), device=self.device)
+        b2d = torch.nan_to_num(project_box3d_to_2d_torch(b, cams, inp.image_size)) * scale  # (V, N, 4)
+        view = torch.arange(len(cams), dtype=torch.float64, device=self.device)[:, None, None]
+        return torch.cat([view.expand(-1, b2d.shape[1], 1), b2d], dim=2).float()
 
-    def roi_crops(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> tuple:
+    def roi_crops(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str, rois=None) -> tuple:
         """Unfused RoIAlign crops of 3D boxes: ((N, C, s, s) left, (N, C, s, s) right or None).
 
         fmap: (1 or 2, C, H_in, W_in) with the left view at batch index 0 and the right
         at 1: the 4-channel bottleneck map for ``stage="rpn"``, the full pyramid map for
         ``"refine"``. Each box is projected with P2 into the left map and, in stereo,
-        with P3 into the right one. s is the stage's head input size, times
-        ``coherence_pool`` in stereo: the grid on which s_i is measured (see
-        :func:`tlnet.model.coherence.fuse`).
+        with P3 into the right one (or ``rois`` from :meth:`project_rois` are given). s is
+        the stage's head input size, times ``coherence_pool`` in stereo: the grid on which
+        s_i is measured (see :func:`tlnet.model.coherence.fuse`). Crops are float32 whatever
+        the model's precision: RoIAlign reads a float32 copy of the map.
         """
         cfg = self.cfg
         if stage not in ("rpn", "refine"):
@@ -202,20 +259,23 @@ class TLNet(nn.Module):
         rpn = stage == "rpn"
         size = cfg.rpn_roi_size if rpn else cfg.refine_roi_size
         pool = cfg.coherence_pool[0 if rpn else 1] if self.stereo else 1
-        rois = [self._rois(boxes, inp.P2, inp.image_size, 0)]
-        if self.stereo:
-            rois.append(self._rois(boxes, inp.P3, inp.image_size, 1))
-        crops = roi_align(fmap, torch.cat(rois), output_size=size * pool, spatial_scale=1.0,
+        if rois is None:
+            rois = self.project_rois(boxes, inp)
+        # float32 NCHW (a no-op for a map already converted by the caller; the CPU kernel would
+        # make the NCHW copy anyway)
+        fmap = fmap.float().contiguous()
+        crops = roi_align(fmap, rois.reshape(-1, 5), output_size=size * pool, spatial_scale=1.0,
                           sampling_ratio=cfg.roi_sampling, aligned=True)
         if not self.stereo:
             return crops, None
-        left, right = crops.split(len(boxes))
+        left, right = crops.split(rois.shape[1])
         return left, right
 
-    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str) -> torch.Tensor:
+    def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str,
+                     rois=None) -> torch.Tensor:
         """The head input of 3D boxes: (N, C', size, size) left crops in mono; in stereo the
         left and right crops of :meth:`roi_crops` fused as the config's fusion says."""
-        return self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage), stage)
+        return self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage, rois), stage)
 
     def fuse_crops(self, left: torch.Tensor, right, stage: str) -> torch.Tensor:
         """Head input from :meth:`roi_crops`' output: ``left`` as it is in mono (``right`` is
@@ -229,24 +289,43 @@ class TLNet(nn.Module):
 
     # ------------------------------------------------------------------ stages
 
+    POOL_CACHE = 8  # anchor pools kept for repeated (camera, plane) pairs
+
+    def anchor_pool(self, inp: FrameInput) -> tuple:
+        """The frame's anchor pool: ((A, 7) anchors, (A, 2) pool5 cells of their projected
+        centres, (A,) tie-break keys). It depends only on P2, the plane and the image size,
+        so the last few are kept (KITTI without plane files, or one camera, reuses them)."""
+        cfg = self.cfg
+        key = (inp.P2.tobytes(), np.asarray(inp.plane, dtype=np.float64).tobytes(), tuple(inp.image_size))
+        hit = self._pools.get(key)
+        if hit is not None:
+            self._pools.move_to_end(key)
+            return hit
+        pool, uv = frame_anchors(self.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth,
+                                 return_uv=True)
+        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL, uv=uv) if len(pool) else \
+            np.zeros((0, 2), np.int64)
+        # saturated probabilities (many exactly 1.0) are ordered by a fixed pseudo-random key
+        tiebreak = np.random.default_rng(len(pool)).random(len(pool))
+        self._pools[key] = hit = (pool, cells, tiebreak)
+        if len(self._pools) > self.POOL_CACHE:
+            self._pools.popitem(last=False)
+        return hit
+
     def select_anchors(self, prob: np.ndarray, inp: FrameInput) -> np.ndarray:
         """Anchors of the frame whose projected-centre cell has objectness >= threshold."""
         cfg = self.cfg
-        pool, uv = frame_anchors(self.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth,
-                                 return_uv=True)
+        pool, cells, tiebreak = self.anchor_pool(inp)
         if len(pool) == 0:
             return pool
-        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL, uv=uv)
         p = prob[cells[:, 0], cells[:, 1]]
         keep = p >= cfg.objectness_threshold
         if not keep.any():
             keep = p >= cfg.objectness_fallback
         idx = np.flatnonzero(keep)
         if len(idx) > cfg.max_anchors:
-            # most probable first; saturated probabilities (many exactly 1.0) are ordered by a
-            # fixed pseudo-random key, so the cap never favours near or yaw-0 anchors
-            tiebreak = np.random.default_rng(len(pool)).random(len(pool))[idx]
-            idx = idx[np.lexsort((tiebreak, -p[idx]))[: cfg.max_anchors]]
+            # most probable first, ties by the fixed key: the cap never favours near or yaw-0 anchors
+            idx = idx[np.lexsort((tiebreak[idx], -p[idx]))[: cfg.max_anchors]]
         return pool[np.sort(idx)]
 
     def proposals(self, anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor) -> tuple:
@@ -277,107 +356,129 @@ class TLNet(nn.Module):
     def forward_train(self, inp: FrameInput, stage: int, rng: np.random.Generator) -> dict:
         """Losses of one frame. stage 1: objectness; 2: + RPN; 3 and 4: + refinement."""
         cfg = self.cfg
-        pool5, feat = self.backbone(inp.images.to(self.device))
-        obj_logits = self.objectness(pool5[:1])
-        losses = {"objectness": self.objectness_loss(obj_logits, inp)}
+        with self._part("backbone forward"):
+            pool5, feat, obj_logits = self.features(inp)
+        with self._part("objectness loss"):
+            losses = {"objectness": self.objectness_loss(obj_logits, inp)}
         if stage < 2:
             return losses
-        prob = torch.softmax(obj_logits.detach(), 1)[0, 1].cpu().numpy()
-        anchors = self.select_anchors(prob, inp)
-        zero = feat.sum() * 0
-        gt = inp.gt_boxes
-        if len(anchors) == 0:
-            losses.update(rpn_cls=zero, rpn_reg=zero)
-            if stage >= 3:
-                losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
-            return losses
-        # ---- RPN targets (axis-aligned BEV IoU, ground truth ortho-rotated)
-        a_aa = to_axis_aligned(anchors)
-        if len(gt):
-            g_aa = to_axis_aligned(gt)
-            iou = iou_bev_axis_aligned(a_aa, g_aa)
-            best = iou.argmax(axis=1)
-            max_iou = iou[np.arange(len(anchors)), best]
-            pos = max_iou >= cfg.rpn_pos_iou
-            # each ground truth keeps its best anchor, so far or off-grid objects still train
-            top = iou.argmax(axis=0)
-            pos[top[iou[top, np.arange(len(gt))] > 0]] = True
-            neg = (max_iou < cfg.rpn_neg_iou) & ~pos
-        else:
-            pos = np.zeros(len(anchors), bool)
-            neg = np.ones(len(anchors), bool)
-            best = np.zeros(len(anchors), np.int64)
-        pos_idx, neg_idx = _sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
-        rpn_map = self.bottleneck(feat)
-        sel = np.concatenate([pos_idx, neg_idx])
-        # the loss needs gradients on the sampled anchors only
-        s_logits, s_deltas = self.rpn(self.roi_features(rpn_map, anchors[sel], inp, "rpn"))
-        labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
-        labels[: len(pos_idx)] = 1
-        losses["rpn_cls"] = _balanced_ce(s_logits, labels)
-        if len(pos_idx):
-            t = encode_rpn(a_aa[pos_idx], to_axis_aligned(gt)[best[pos_idx]])
-            losses["rpn_reg"] = RPN_REG_WEIGHT * _smooth_l1(s_deltas[: len(pos_idx)],
-                                                            torch.from_numpy(t).float().to(self.device))
-        else:
-            losses["rpn_reg"] = zero
+        with self._part("anchors + RPN targets"):
+            prob = torch.softmax(obj_logits.detach(), 1)[0, 1].cpu().numpy()
+            anchors = self.select_anchors(prob, inp)
+            zero = feat.float().sum() * 0
+            gt = inp.gt_boxes
+            if len(anchors) == 0:
+                losses.update(rpn_cls=zero, rpn_reg=zero)
+                if stage >= 3:
+                    losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
+                return losses
+            # ---- RPN targets (axis-aligned BEV IoU, ground truth ortho-rotated)
+            a_aa = to_axis_aligned(anchors)
+            if len(gt):
+                g_aa = to_axis_aligned(gt)
+                iou = iou_bev_axis_aligned(a_aa, g_aa)
+                best = iou.argmax(axis=1)
+                max_iou = iou[np.arange(len(anchors)), best]
+                pos = max_iou >= cfg.rpn_pos_iou
+                # each ground truth keeps its best anchor, so far or off-grid objects still train
+                top = iou.argmax(axis=0)
+                pos[top[iou[top, np.arange(len(gt))] > 0]] = True
+                neg = (max_iou < cfg.rpn_neg_iou) & ~pos
+            else:
+                pos = np.zeros(len(anchors), bool)
+                neg = np.ones(len(anchors), bool)
+                best = np.zeros(len(anchors), np.int64)
+            pos_idx, neg_idx = _sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
+            sel = np.concatenate([pos_idx, neg_idx])
+            # every anchor is projected once; the sampled ones and (stage 3) all of them are cropped
+            rois = self.project_rois(anchors, inp)
+        with self._part("RPN RoIAlign + fusion (sampled)"):
+            rpn_map = self.rpn_map(feat)
+            x = self.roi_features(rpn_map, None, inp, "rpn", rois[:, torch.from_numpy(sel).to(self.device)])
+        with self._part("RPN head + loss"):
+            # the loss needs gradients on the sampled anchors only
+            s_logits, s_deltas = self.run_head(self.rpn, x)
+            labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
+            labels[: len(pos_idx)] = 1
+            losses["rpn_cls"] = _balanced_ce(s_logits, labels)
+            if len(pos_idx):
+                t = encode_rpn(a_aa[pos_idx], to_axis_aligned(gt)[best[pos_idx]])
+                losses["rpn_reg"] = RPN_REG_WEIGHT * _smooth_l1(s_deltas[: len(pos_idx)],
+                                                                torch.from_numpy(t).float().to(self.device))
+            else:
+                losses["rpn_reg"] = zero
         if stage < 3:
             return losses
         # ---- refinement: proposals from every anchor (no gradient flows into them)
         # as at inference: no dropout noise in the proposals (and no cost of it on every anchor)
-        rpn_mode = self.rpn.training
-        self.rpn.eval()
-        with torch.no_grad():
-            logits, deltas = self.rpn(self.roi_features(rpn_map, anchors, inp, "rpn"))
-        self.rpn.train(rpn_mode)
-        props, _ = self.proposals(anchors, logits, deltas)
-        if cfg.add_gt_proposals and len(gt):
-            props = np.concatenate([props, gt], axis=0)
-        if len(gt):
-            iou = iou_bev_axis_aligned(to_axis_aligned(props), to_axis_aligned(gt))
-            best = iou.argmax(axis=1)
-            max_iou = iou[np.arange(len(props)), best]
-            pos, neg = max_iou >= cfg.refine_pos_iou, max_iou < cfg.refine_neg_iou
-        else:
-            pos, neg = np.zeros(len(props), bool), np.ones(len(props), bool)
-        pos_idx, neg_idx = _sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
-        sel = np.concatenate([pos_idx, neg_idx])
+        with self._part("RPN on all anchors (no grad)"):
+            rpn_mode = self.rpn.training
+            self.rpn.eval()
+            with torch.no_grad():
+                logits, deltas = self.run_head(self.rpn, self.roi_features(rpn_map.detach(), None, inp, "rpn", rois))
+            self.rpn.train(rpn_mode)
+        with self._part("proposals + refinement targets"):
+            props, _ = self.proposals(anchors, logits, deltas)
+            if cfg.add_gt_proposals and len(gt):
+                props = np.concatenate([props, gt], axis=0)
+            if len(gt):
+                iou = iou_bev_axis_aligned(to_axis_aligned(props), to_axis_aligned(gt))
+                best = iou.argmax(axis=1)
+                max_iou = iou[np.arange(len(props)), best]
+                pos, neg = max_iou >= cfg.refine_pos_iou, max_iou < cfg.refine_neg_iou
+            else:
+                pos, neg = np.zeros(len(props), bool), np.ones(len(props), bool)
+            pos_idx, neg_idx = _sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
+            sel = np.concatenate([pos_idx, neg_idx])
         if len(sel) == 0:
             losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
             return losses
-        cls, box, ori = self.refine(self.roi_features(feat, props[sel], inp, "refine"))
-        labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
-        labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
-        losses["refine_cls"] = _balanced_ce(cls, labels)
-        if len(pos_idx):
-            t = torch.from_numpy(encode_refine(props[pos_idx], gt[best[pos_idx]], cfg.orientation)).float().to(self.device)
-            losses["refine_box"] = REFINE_BOX_WEIGHT * _smooth_l1(box[: len(pos_idx)], t[:, :6])
-            losses["refine_ori"] = REFINE_ORI_WEIGHT * _smooth_l1(ori[: len(pos_idx)], t[:, 6:])
-        else:
-            losses.update(refine_box=zero, refine_ori=zero)
+        with self._part("refinement RoIAlign + fusion"):
+            x = self.roi_features(feat, props[sel], inp, "refine")
+        with self._part("refinement head + loss"):
+            cls, box, ori = self.run_head(self.refine, x)
+            labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
+            labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
+            losses["refine_cls"] = _balanced_ce(cls, labels)
+            if len(pos_idx):
+                t = torch.from_numpy(encode_refine(props[pos_idx], gt[best[pos_idx]], cfg.orientation)).float()
+                t = t.to(self.device)
+                losses["refine_box"] = REFINE_BOX_WEIGHT * _smooth_l1(box[: len(pos_idx)], t[:, :6])
+                losses["refine_ori"] = REFINE_ORI_WEIGHT * _smooth_l1(ori[: len(pos_idx)], t[:, 6:])
+            else:
+                losses.update(refine_box=zero, refine_ori=zero)
         return losses
 
     @torch.no_grad()
     def predict(self, inp: FrameInput) -> dict:
         """Detections of one frame: dict of boxes (N, 7), scores (N,), and the stage outputs."""
         cfg = self.cfg
-        pool5, feat = self.backbone(inp.images.to(self.device))
-        prob = torch.softmax(self.objectness(pool5[:1]), 1)[0, 1].cpu().numpy()
-        anchors = self.select_anchors(prob, inp)
+        with self._part("backbone"):
+            pool5, feat, obj_logits = self.features(inp)
+        with self._part("objectness + anchor filter"):
+            prob = torch.softmax(obj_logits, 1)[0, 1].cpu().numpy()
+            anchors = self.select_anchors(prob, inp)
         empty = {"boxes": np.zeros((0, 7)), "scores": np.zeros(0), "objectness": prob, "num_anchors": len(anchors),
                  "proposals": np.zeros((0, 7))}
         if len(anchors) == 0:
             return empty
-        logits, deltas = self.rpn(self.roi_features(self.bottleneck(feat), anchors, inp, "rpn"))
-        props, _ = self.proposals(anchors, logits, deltas)
+        with self._part("RPN RoIAlign (+ fusion)"):
+            x = self.roi_features(self.rpn_map(feat), anchors, inp, "rpn")
+        with self._part("RPN head"):
+            logits, deltas = self.run_head(self.rpn, x)
+        with self._part("RPN decoding + NMS + top K"):
+            props, _ = self.proposals(anchors, logits, deltas)
         if len(props) == 0:
             return empty
-        cls, box, ori = self.refine(self.roi_features(feat, props, inp, "refine"))
-        scores = torch.softmax(cls.float(), 1)[:, 1].cpu()
-        deltas = torch.cat([box, ori], 1).double().cpu().numpy()
-        boxes = decode_refine(props, deltas, cfg.orientation)
-        keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
-                        cfg.final_topk).numpy()
-        keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
+        with self._part("refinement RoIAlign (+ fusion)"):
+            x = self.roi_features(feat, props, inp, "refine")
+        with self._part("refinement head + decoding + NMS"):
+            cls, box, ori = self.run_head(self.refine, x)
+            scores = torch.softmax(cls, 1)[:, 1].cpu()
+            deltas = torch.cat([box, ori], 1).double().cpu().numpy()
+            boxes = decode_refine(props, deltas, cfg.orientation)
+            keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
+                            cfg.final_topk).numpy()
+            keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
         return {"boxes": boxes[keep], "scores": scores.numpy()[keep].astype(np.float64), "objectness": prob,
                 "num_anchors": len(anchors), "proposals": props}

@@ -1,0 +1,174 @@
+"""train.precision: bf16 autocast on the CPU, float32 where it matters, float32 checkpoints."""
+
+import numpy as np
+import pytest
+import torch
+
+from tlnet.config import make_config
+from tlnet.data.dataset import KittiDataset
+from tlnet.errors import TLNetError
+from tlnet.model import precision as amp
+from tlnet.model.coherence import coherence_scores
+from tlnet.model.detector import TLNet, make_input
+from tlnet.training import load_checkpoint_file, train
+
+from test_model import CARS, scene  # noqa: F401  (module fixture: a 2-frame stereo scene)
+
+BF16 = amp.supported("bf16", "cpu")
+needs_bf16 = pytest.mark.skipif(not BF16, reason="this CPU has no bf16 fast path (AVX-512-BF16 / AMX)")
+
+
+def test_resolve_falls_back_to_fp32_with_one_notice(capsys):
+    assert amp.resolve("fp32", "cpu") == "fp32"
+    amp._NOTICED.clear()
+    assert amp.resolve("fp16", "cpu") == "fp32"  # fp16 is a CUDA precision
+    assert amp.resolve("fp16", "cpu") == "fp32"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["tlnet: train.precision=fp16 requested but fp16 runs on CUDA only; running in fp32"]
+    assert amp.grad_scaler("fp16", "cpu") is None and amp.grad_scaler("bf16", "cpu") is None
+    with pytest.raises(ValueError):
+        amp.resolve("int8", "cpu")
+
+
+def test_config_checks_precision_and_presets_default_to_bf16():
+    with pytest.raises(TLNetError, match="train.precision must be one of fp32, bf16, fp16"):
+        make_config("cpu", ["train.precision=half"])
+    for preset in ("paper", "cpu", "demo"):
+        assert make_config(preset).train.precision == "bf16"
+    assert make_config("tiny").train.precision == "fp32"
+
+
+@needs_bf16
+def test_coherence_is_float32_under_autocast():
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(6, 4, 5, 5, generator=g)
+    right = left + 0.01 * torch.rand(6, 4, 5, 5, generator=g)  # nearly equal: s_i close to 1
+    ref = coherence_scores(left.double(), right.double())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        s = coherence_scores(left.bfloat16(), right.bfloat16())
+        s32 = coherence_scores(left, right)
+    assert s.dtype == torch.float32 and s32.dtype == torch.float32
+    torch.testing.assert_close(s32.double(), ref, atol=1e-6, rtol=0)
+    # the bf16 inputs are rounded (8-bit mantissa), the cosine over them is not
+    assert (s.double() - ref).abs().max() < 2e-3
+
+
+@needs_bf16
+def test_bf16_model_keeps_float32_rois_coherence_and_weights(scene):  # noqa: F811
+    cfg = make_config("tiny", mode="stereo").model
+    torch.manual_seed(0)
+    model = TLNet(cfg)
+    assert model.set_precision("bf16") == "bf16"
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
+    pool5, feat, logits = model.features(inp)
+    assert feat.dtype == torch.bfloat16 and logits.dtype == torch.float32
+    assert feat.is_contiguous(memory_format=torch.channels_last)
+    left, right = model.roi_crops(feat, CARS, inp, "refine")
+    assert left.dtype == right.dtype == torch.float32
+    fused = model.roi_features(feat, CARS, inp, "refine")
+    assert fused.dtype == torch.float32
+    s = coherence_scores(left, right)[:, :, None, None]
+    torch.testing.assert_close(fused, s * (left + right))
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+
+
+def _trained(scene, mode, iterations=60):  # noqa: F811
+    torch.manual_seed(0)
+    cfg = make_config("tiny", ["model.dropout=0"], mode=mode)
+    cfg.model.anchor_size = (1.5, 1.65, 4.0)
+    model = TLNet(cfg.model)
+    inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for it in range(iterations):
+        loss = sum(model.forward_train(inp, 3, np.random.default_rng(it)).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model.eval(), inp
+
+
+def _stages(model, inp, proposals):
+    """Objectness map, RPN scores of the frame's anchors, and the refined boxes and scores of
+    the given proposals: every stage on fixed inputs, so two precisions can be compared."""
+    from tlnet.model.anchors import decode_refine
+
+    with torch.no_grad():
+        _, feat, logits = model.features(inp)
+        prob = torch.softmax(logits, 1)[0, 1].numpy()
+        anchors = model.select_anchors(prob, inp)
+        rpn, _ = model.run_head(model.rpn, model.roi_features(model.rpn_map(feat), anchors, inp, "rpn"))
+        cls, box, ori = model.run_head(model.refine, model.roi_features(feat, proposals, inp, "refine"))
+    boxes = decode_refine(proposals, torch.cat([box, ori], 1).double().numpy(), model.cfg.orientation)
+    return prob, anchors, torch.softmax(rpn, 1)[:, 1].numpy(), boxes, torch.softmax(cls, 1)[:, 1].numpy()
+
+
+@needs_bf16
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
+    """bf16 rounds activations to 8 mantissa bits (0.4 %). On the same weights and inputs
+    it moves the objectness and scores by at most 0.03 and the refined boxes by at most
+    5 cm (centre and size) and 0.02 rad, for the same proposals. The final detections then
+    differ only where two boxes nearly tie in NMS: most of fp32's best ten reappear within 5 cm."""
+    model, inp = _trained(scene, mode)
+    model.set_precision("fp32")
+    ref = model.predict(inp)
+    props = ref["proposals"]
+    p32, a32, r32, b32, s32 = _stages(model, inp, props)
+    model.set_precision("bf16")
+    out = model.predict(inp)
+    p16, a16, r16, b16, s16 = _stages(model, inp, props)
+    assert np.abs(p16 - p32).max() < 0.03
+    assert np.array_equal(a16, a32)  # the same anchors pass the filter
+    assert np.abs(r16 - r32).max() < 0.03
+    assert np.abs(s16 - s32).max() < 0.03
+    assert np.abs(b16[:, :6] - b32[:, :6]).max() < 0.05
+    dyaw = (b16[:, 6] - b32[:, 6] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(dyaw).max() < 0.02
+    best = ref["boxes"][:10]
+    twins = [np.linalg.norm(out["boxes"][:, [0, 2]] - b[[0, 2]], axis=1).min() < 0.05 for b in best]
+    assert len(best) >= 4 and np.mean(twins) >= 0.6, twins
+
+
+@needs_bf16
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_bf16_training_lowers_each_loss_like_fp32(scene, mode):  # noqa: F811
+    curves = {}
+    for prec in ("fp32", "bf16"):
+        torch.manual_seed(0)
+        cfg = make_config("tiny", ["model.dropout=0"], mode=mode)
+        cfg.model.anchor_size = (1.5, 1.65, 4.0)
+        model = TLNet(cfg.model)
+        model.set_precision(prec)
+        inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg.model)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        history = []
+        for it in range(40):
+            losses = model.forward_train(inp, 3, np.random.default_rng(it))
+            assert all(v.dtype == torch.float32 for v in losses.values())
+            history.append(float(sum(losses.values()).detach()))
+            opt.zero_grad()
+            sum(losses.values()).backward()
+            opt.step()
+        curves[prec] = (history[0], np.mean(history[:5]), np.mean(history[-5:]))
+    (f, f0, f1), (b, b0, b1) = curves["fp32"], curves["bf16"]
+    assert abs(b - f) < 0.02 * f  # the same weights and frame: the same first loss
+    assert b1 < 0.7 * b0  # bf16 learns...
+    assert b1 < 1.5 * f1  # ...about as far as fp32 in the same steps
+
+
+@needs_bf16
+def test_bf16_training_writes_float32_checkpoints_and_resumes_exactly(scene, tmp_path):  # noqa: F811
+    sets = ["train.precision=bf16", "train.stage_iters=2,2,2,2", "train.checkpoint_every=100"]
+    train(make_config("tiny", sets, mode="stereo"), scene, "train", tmp_path / "a", progress=False, max_iterations=5)
+    train(make_config("tiny", sets, mode="stereo"), scene, "train", tmp_path / "a", resume=True, progress=False,
+          max_iterations=1)
+    res = train(make_config("tiny", sets, mode="stereo"), scene, "train", tmp_path / "b", progress=False,
+                max_iterations=6)
+    assert res["precision"] == "bf16"
+    a = load_checkpoint_file(tmp_path / "a" / "last.pt")
+    b = load_checkpoint_file(tmp_path / "b" / "last.pt")
+    assert a["config"]["train"]["precision"] == "bf16"
+    for k, v in b["model"].items():
+        assert not v.is_floating_point() or v.dtype == torch.float32, k
+        torch.testing.assert_close(a["model"][k], v, msg=k)
+    assert "precision" in (tmp_path / "b" / "metrics.csv").read_text().splitlines()[0]
