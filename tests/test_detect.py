@@ -49,6 +49,22 @@ def test_detect_stereo_and_mono_write_results_and_picture(scene, checkpoints, tm
     _check_result(tmp_path / "m" / "000000.txt")
 
 
+def test_detect_precision_reaches_the_model(scene, checkpoints, tmp_path, monkeypatch):  # noqa: F811
+    import tlnet.inference as inference
+
+    seen = []
+    load = inference.load_model
+    monkeypatch.setattr(inference, "load_model", lambda *a, **k: seen.append(load(*a, **k)) or seen[-1])
+    for prec in ("fp32", "bf16"):
+        assert main(["detect"] + _pair(scene) + ["--checkpoint", str(checkpoints["stereo"]), "--precision", prec,
+                                                 "--out", str(tmp_path / prec)]) == 0
+        _check_result(tmp_path / prec / "000000.txt")
+    from tlnet.model.precision import supported
+
+    # the tiny checkpoints are trained in fp32; --precision overrides what they say
+    assert [m.precision for m, _ in seen] == ["fp32", "bf16" if supported("bf16", "cpu") else "fp32"]
+
+
 def test_detect_bad_inputs_give_one_line(scene, checkpoints, tmp_path, capsys):  # noqa: F811
     stereo = ["--checkpoint", str(checkpoints["stereo"]), "--out", str(tmp_path / "o")]
     # stereo checkpoint without --right

@@ -76,3 +76,22 @@ def test_frame_stream_worker_error_is_the_one_line_error(scene, tmp_path):  # no
     with pytest.raises(TLNetError) as err:
         list(frame_stream(cache, [(0, 0), (1, 1)], workers=1))
     assert "\n" not in str(err.value) and "000001.png" in str(err.value)
+
+
+def test_training_with_a_worker_equals_training_without(scene, tmp_path):  # noqa: F811
+    """Same steps whatever train.workers: the loader must not touch the torch RNG (dropout),
+    and a run resumed with a worker continues exactly."""
+    from tlnet.training import load_checkpoint_file, train
+
+    sets = ["train.stage_iters=2,2,2,2", "train.checkpoint_every=100", "model.dropout=0.5"]
+    train(make_config("tiny", sets + ["train.workers=0"], mode="stereo"), scene, "train", tmp_path / "w0",
+          progress=False)
+    train(make_config("tiny", sets + ["train.workers=1"], mode="stereo"), scene, "train", tmp_path / "w1",
+          progress=False, max_iterations=5)
+    train(make_config("tiny", sets + ["train.workers=1"], mode="stereo"), scene, "train", tmp_path / "w1",
+          resume=True, progress=False)
+    a = load_checkpoint_file(tmp_path / "w0" / "final.pt")
+    b = load_checkpoint_file(tmp_path / "w1" / "final.pt")
+    assert b["config"]["train"]["workers"] == 1
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k

@@ -172,3 +172,22 @@ def test_bf16_training_writes_float32_checkpoints_and_resumes_exactly(scene, tmp
         assert not v.is_floating_point() or v.dtype == torch.float32, k
         torch.testing.assert_close(a["model"][k], v, msg=k)
     assert "precision" in (tmp_path / "b" / "metrics.csv").read_text().splitlines()[0]
+
+
+def test_scaled_training_counts_and_logs_skipped_steps(scene, tmp_path, monkeypatch):  # noqa: F811
+    """The fp16 path (a GradScaler) on the CPU: a scale so large that the scaled loss
+    overflows makes the scaler skip steps; they are counted, logged and leave the weights alone."""
+    import tlnet.training as training
+
+    monkeypatch.setattr(training.amp, "grad_scaler",
+                        lambda precision, device: torch.amp.GradScaler("cpu", init_scale=2.0 ** 127))
+    cfg = make_config("tiny", ["train.stage_iters=2,0,0,0", "train.log_every=1"], mode="mono")
+    res = train(cfg, scene, "train", tmp_path / "run", progress=False)
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    skipped = [int(r.split(",")[-1]) for r in rows[1:]]
+    assert skipped == [1, 2] and res["skipped_steps"] == 2  # 1.7 x 2^127 overflows, and so does half of it
+    state = load_checkpoint_file(tmp_path / "run" / "final.pt")
+    assert state["grad_scaler"]["scale"] == 2.0 ** 125  # each skipped step halved the scale
+    torch.manual_seed(cfg.train.seed)
+    untrained = TLNet(cfg.model).state_dict()
+    assert all(torch.equal(v, state["model"][k]) for k, v in untrained.items())  # no step was taken

@@ -157,8 +157,11 @@ def frame_stream(cache: FrameCache, jobs: list, workers: int):
     for it, index in jobs:
         plan.append((it, index, not (cache.keep and index in seen)))
         seen.add(index)
+    # its own generator: a DataLoader otherwise draws its worker seed from the global torch RNG,
+    # which would shift the dropout masks (and break exact resume, which restores that RNG)
     loader = torch.utils.data.DataLoader(_Decode(cache.ds, cache.cfg), batch_size=None, sampler=plan,
-                                         num_workers=workers, prefetch_factor=4, collate_fn=_first)
+                                         num_workers=workers, prefetch_factor=4, collate_fn=_first,
+                                         generator=torch.Generator().manual_seed(0))
     for it, index, inp in loader:
         if isinstance(inp, TLNetError):
             raise inp

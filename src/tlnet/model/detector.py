@@ -296,7 +296,8 @@ class TLNet(nn.Module):
         centres, (A,) tie-break keys). It depends only on P2, the plane and the image size,
         so the last few are kept (KITTI without plane files, or one camera, reuses them)."""
         cfg = self.cfg
-        key = (inp.P2.tobytes(), np.asarray(inp.plane, dtype=np.float64).tobytes(), tuple(inp.image_size))
+        key = (np.asarray(inp.P2, dtype=np.float64).tobytes(), np.asarray(inp.plane, dtype=np.float64).tobytes(),
+               tuple(inp.image_size), tuple(cfg.anchor_size), cfg.anchor_min_depth)
         hit = self._pools.get(key)
         if hit is not None:
             self._pools.move_to_end(key)
@@ -332,13 +333,13 @@ class TLNet(nn.Module):
         """Decode RPN outputs, BEV NMS, top K. Returns ((K, 7) boxes, (K,) scores)."""
         cfg = self.cfg
         scores = torch.softmax(logits.detach().float(), dim=1)[:, 1].cpu()
-        aa = decode_rpn(to_axis_aligned(anchors), deltas.detach().double().cpu().numpy())
-        # NMS is quadratic: run it on the best rpn_pre_nms boxes only (as Faster R-CNN)
-        pre = torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms]
-        keep = nms_topk(torch.from_numpy(bev_extents(aa[pre.numpy()])).float(), scores[pre], cfg.rpn_nms_iou,
-                        cfg.rpn_topk)
-        keep = pre[keep].numpy()
-        return from_axis_aligned(aa[keep]), scores.numpy()[keep]
+        # NMS is quadratic: run it on the best rpn_pre_nms boxes only (as Faster R-CNN); decoding
+        # is row by row, so only those rows are decoded
+        pre = torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms].numpy()
+        aa = decode_rpn(to_axis_aligned(anchors[pre]), deltas.detach()[torch.from_numpy(pre).to(deltas.device)]
+                        .double().cpu().numpy())
+        keep = nms_topk(torch.from_numpy(bev_extents(aa)).float(), scores[pre], cfg.rpn_nms_iou, cfg.rpn_topk).numpy()
+        return from_axis_aligned(aa[keep]), scores.numpy()[pre[keep]]
 
     def objectness_loss(self, logits: torch.Tensor, inp: FrameInput) -> torch.Tensor:
         cfg = self.cfg
