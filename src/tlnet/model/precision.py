@@ -45,7 +45,12 @@ def supported(precision: str, device) -> bool:
     if precision == "fp32":
         return True
     if device.type == "cuda":
-        return precision == "fp16" or torch.cuda.is_bf16_supported()
+        if precision == "fp16":
+            return True
+        try:  # native bf16 only (Ampere and later): emulated bf16 is slower than fp32
+            return torch.cuda.is_bf16_supported(including_emulation=False)
+        except TypeError:  # torch before 2.3 has no emulation and no such argument
+            return torch.cuda.is_bf16_supported()
     if device.type == "cpu":
         return precision == "bf16" and _cpu_has_bf16()
     return False
