@@ -73,8 +73,9 @@ def main() -> None:
 
 
 def time_frames(model, inputs) -> tuple:
-    """Per frame: seconds of ``model.predict``, seconds of the backbone (``model.features``,
-    in the model's precision) timed just before on the same input, and predict's output.
+    """Per frame: seconds of ``model.predict``, seconds of the backbone (``model.features``:
+    the CNN, the objectness conv and the copy to the device, in the model's precision) timed
+    just before on the same input, and predict's output.
     One warm-up call first."""
     total, backbone, outs = [], [], []
     with torch.inference_mode():

@@ -17,6 +17,9 @@ Frames are preprocessed before timing: this measures the step, not PNG decoding 
 
 ``--breakdown`` also prints where a refinement-stage step and a prediction spend their
 time (the detector's named parts, plus backward and the optimiser step).
+
+The timings are for the CPU: steps are timed without CUDA synchronisation and without the
+fp16 GradScaler that ``tlnet train`` adds on a GPU.
 """
 
 from __future__ import annotations

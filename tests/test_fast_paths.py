@@ -63,6 +63,8 @@ def test_frame_stream_with_a_worker_yields_the_in_process_frames(scene, keep):  
         assert x.frame_id == y.frame_id
         assert torch.equal(x.images, y.images) and np.array_equal(x.P3, y.P3)
     assert len(fast.items) == (2 if keep else 0)
+    # the cache holds ordinary tensors, not the worker's shared-memory ones (one fd each)
+    assert not any(inp.images.is_shared() for _, inp in b)
 
 
 def test_frame_stream_worker_error_is_the_one_line_error(scene, tmp_path):  # noqa: F811

@@ -30,6 +30,16 @@ def test_resolve_falls_back_to_fp32_with_one_notice(capsys):
         amp.resolve("int8", "cpu")
 
 
+def test_checkpoints_from_before_the_setting_run_as_they_were_trained():
+    from tlnet.config import config_from_dict
+
+    old = make_config("cpu").to_dict()
+    for key in ("precision", "channels_last", "workers"):
+        del old["train"][key]
+    cfg = config_from_dict(old)
+    assert cfg.train.precision == "fp32" and cfg.train.channels_last is False
+
+
 def test_config_checks_precision_and_presets_default_to_bf16():
     with pytest.raises(TLNetError, match="train.precision must be one of fp32, bf16, fp16"):
         make_config("cpu", ["train.precision=half"])

@@ -30,6 +30,7 @@ from .model import precision as amp
 from .model.detector import TLNet, make_input
 
 STAGE_NAMES = ("objectness", "rpn", "refinement", "sgd")
+MAX_SKIPPED_IN_A_ROW = 50  # fp16: consecutive overflowing steps after which the loss is reported
 
 
 def stage_of(iteration: int, stage_iters) -> int:
@@ -165,6 +166,10 @@ def frame_stream(cache: FrameCache, jobs: list, workers: int):
     for it, index, inp in loader:
         if isinstance(inp, TLNetError):
             raise inp
+        if inp is not None:
+            # a worker's tensor lives in shared memory and holds a file descriptor; a cache of
+            # thousands of them would exhaust both, so it keeps an ordinary copy
+            inp.images = inp.images.clone()
         yield it, (cache.items[index] if inp is None else cache.put(index, inp))
 
 
@@ -253,15 +258,20 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     stop = total if max_iterations is None else min(total, start + max_iterations)
     model.train()
     smoothed = {}
-    skipped = 0  # fp16 steps the GradScaler skipped (inf/NaN gradients)
+    skipped = int(state["extra"].get("skipped_steps", 0)) if state is not None else 0  # fp16 steps skipped
+    streak = 0  # consecutive skipped steps
     t0 = time.time()
     bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
                disable=not progress, dynamic_ncols=True)
     val_rows = []
 
+    orders = {}
+
     def frame_index(it):
         epoch, pos = divmod(it, len(eligible))
-        return eligible[np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))[pos]]
+        if epoch not in orders:
+            orders[epoch] = np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))
+        return eligible[orders[epoch][pos]]
 
     frames = frame_stream(cache, [(it, frame_index(it)) for it in range(start, stop)], cfg.train.workers)
     for it, inp in zip(bar, (inp for _, inp in frames)):
@@ -273,7 +283,9 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
             inp = inp.flip()
         losses = model.forward_train(inp, stage, rng)
         loss = sum(losses.values())
-        if not torch.isfinite(loss):
+        # with fp16 an overflow is the GradScaler's to skip (it lowers the scale); a loss that
+        # stays non-finite, or any in fp32/bf16, is a real problem
+        if not torch.isfinite(loss) and (scaler is None or streak >= MAX_SKIPPED_IN_A_ROW):
             raise TLNetError(f"loss became {float(loss)} at iteration {it} (frame {inp.frame_id}); "
                              "lower train.lr or check the data", out)
         optimizer.zero_grad(set_to_none=True)
@@ -292,7 +304,9 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
             scale = scaler.get_scale()
             scaler.step(optimizer)
             scaler.update()
-            skipped += int(scaler.get_scale() < scale)  # the scale only drops on a skipped step
+            dropped = scaler.get_scale() < scale  # the scale only drops on a skipped step
+            skipped += int(dropped)
+            streak = streak + 1 if dropped else 0
         for k, v in losses.items():
             v = float(v.detach())
             smoothed[k] = 0.9 * smoothed.get(k, v) + 0.1 * v
@@ -306,14 +320,16 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
                                                "refine_ori")},
                                            "precision": model.precision, "skipped_steps": skipped})
         if done % cfg.train.checkpoint_every == 0 or done == stop:
-            save_checkpoint(last, model, optimizer, cfg, done, scaler=scaler)
+            save_checkpoint(last, model, optimizer, cfg, done, scaler=scaler,
+                            extra={"precision": model.precision, "skipped_steps": skipped})
         if val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < total and stage >= 3:
             val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
             model.train()
     bar.close()
     seconds = time.time() - t0
     if stop == total:
-        save_checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler=scaler)
+        save_checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler=scaler,
+                        extra={"precision": model.precision, "skipped_steps": skipped})
         if val_split:
             val_rows.append(_validate(model, cfg, data_root, val_split, out, total))
     return {"iterations": stop - start, "seconds": seconds, "iterations_per_second": (stop - start) / max(seconds, 1e-9),

@@ -150,7 +150,7 @@ def project_box3d_to_2d_torch(boxes, cams, image_size):
 
     from .boxes import _CORNER_A, _CORNER_B, _CORNER_Y
 
-    single = np.ndim(cams) == 2 and not isinstance(cams, (list, tuple))
+    single = not (isinstance(cams, (list, tuple)) and np.ndim(np.asarray(cams[0], dtype=np.float64)) == 2)
     cams = [cams] if single else list(cams)
     b = boxes.to(torch.float64)
     n, dev = b.shape[0], b.device

@@ -308,6 +308,8 @@ class TLNet(nn.Module):
             np.zeros((0, 2), np.int64)
         # saturated probabilities (many exactly 1.0) are ordered by a fixed pseudo-random key
         tiebreak = np.random.default_rng(len(pool)).random(len(pool))
+        for a in (pool, cells, tiebreak):
+            a.flags.writeable = False  # shared by every later step of a frame with this key
         self._pools[key] = hit = (pool, cells, tiebreak)
         if len(self._pools) > self.POOL_CACHE:
             self._pools.popitem(last=False)

@@ -33,9 +33,12 @@ _NOTICED = set()
 
 
 def _cpu_has_bf16() -> bool:
+    """Native bf16 arithmetic (AVX-512-BF16 or AMX). oneDNN also runs bf16 on plain AVX-512 by
+    emulation, several times slower than fp32, which is not a fast path."""
     try:
-        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # older torch builds lack the probe
+        return bool(torch.backends.mkldnn.is_available()
+                    and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()))
+    except (AttributeError, RuntimeError):  # torch builds without the probes
         return False
 
 
