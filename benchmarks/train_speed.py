@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import platform
 import time
+from contextlib import nullcontext
 
 import numpy as np
 import torch
@@ -54,7 +55,7 @@ def time_training(model, cfg, inputs, iterations: int, timer: PartTimer | None =
                 inp = inp.flip()
             measured = timer is not None and stage == 3 and k >= 3
             model.timer = timer if measured else None
-            part = timer if measured else (lambda name: _Null())
+            part = timer if measured else (lambda name: nullcontext())
             t = time.perf_counter()
             loss = sum(model.forward_train(inp, min(stage, 3), rng).values())
             with part("backward"):
@@ -66,14 +67,6 @@ def time_training(model, cfg, inputs, iterations: int, timer: PartTimer | None =
         model.timer = None
         per_stage.append(float(np.mean(times[3:])))
     return per_stage
-
-
-class _Null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 def time_inference(model, inputs, timer: PartTimer) -> tuple:

@@ -368,7 +368,7 @@ class TLNet(nn.Module):
         with self._part("anchors + RPN targets"):
             prob = torch.softmax(obj_logits.detach(), 1)[0, 1].cpu().numpy()
             anchors = self.select_anchors(prob, inp)
-            zero = feat.float().sum() * 0
+            zero = feat.sum().float() * 0  # a zero loss still tied to the graph (no map copy)
             gt = inp.gt_boxes
             if len(anchors) == 0:
                 losses.update(rpn_cls=zero, rpn_reg=zero)
