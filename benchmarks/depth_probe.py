@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from tlnet.data.dataset import KittiDataset
-from tlnet.data.synth.camera import camera_center
+from tlnet.geometry import slide_along_ray
 from tlnet.evaluation.kitti import in_difficulty
 from tlnet.inference import load_model
 from tlnet.model.anchors import decode_refine
@@ -45,12 +45,8 @@ from tlnet.model.detector import make_input
 
 
 def slide(boxes: np.ndarray, P2: np.ndarray, dz) -> np.ndarray:
-    """(N, 7) boxes moved along the left camera's ray through their centre by ``dz`` metres of depth."""
-    out = boxes.copy()
-    centre = camera_center(P2)
-    scale = (boxes[:, 2] + dz - centre[2]) / (boxes[:, 2] - centre[2])
-    out[:, :3] = centre + (boxes[:, :3] - centre) * scale[:, None]
-    return out
+    """(N, 7) boxes moved along the left camera's ray through their bottom centre by ``dz`` metres of depth."""
+    return slide_along_ray(boxes, P2, dz)
 
 
 def main() -> None:

@@ -4,9 +4,19 @@ Every row is trained with the same data, seed, preset and schedule, evaluated on
 same split with ``tlnet eval``'s code, and printed as Markdown tables (R11, as the paper):
 
     python benchmarks/experiments.py --data data/synth --out runs/exp \
-        --rows mono,stereo,add,concat [--preset cpu] [--set key=value ...]
+        --rows mono,stereo,add,concat [--seeds 0,1,2] [--preset cpu] [--set key=value ...]
 
-Rows: ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` and
+With ``--seeds`` every row is trained once per seed (``RUN = OUT/ROW_sSEED``, ``--set
+train.seed=SEED``) and the tables give each seed and the mean +- std (population std over
+the seeds) of every cell, so that a difference between rows can be read against the
+seed-to-seed spread (3-5 AP for one seed on synthetic data).
+
+The ablation of the ``cpu`` preset (832x256, issue 15): ``mono_30`` (mono with the
+``cpu`` preset's own mono schedule, 8,800 iterations: 30 minutes alone, equal wall time
+with stereo), ``mono_eq`` (mono at stereo's 4,600 iterations: equal iterations),
+``stereo``, ``stereo_official``, ``add``, ``concat`` (all at 4,600).
+
+Older rows (measured with the 416x128 ``cpu`` preset of earlier versions): ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` and
 ``concat`` (stereo with plain addition / concatenation in both stages); ``stereo_s28``
 (reweighting with s_i measured on 28x28 refinement crops, ``model.coherence_pool=1,4``);
 ``stereo_official`` (the official code's mean-centred, clamped coherence, reweighting the
@@ -32,10 +42,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from tlnet.demo import paper_tables
+
+CPU_STEREO_ITERS = "400,800,3000,400"  # tlnet.config.CPU_STEREO_ITERS
 
 ROWS = {  # the extra tlnet train arguments of each row
     "mono": ["--mode", "mono"],
+    "mono_30": ["--mode", "mono"],  # the cpu preset gives mono its own 30-minute schedule
+    "mono_eq": ["--mode", "mono", "--set", f"train.stage_iters={CPU_STEREO_ITERS}"],
     "stereo": ["--mode", "stereo"],
     "add": ["--mode", "stereo", "--set", "model.fusion_rpn=add", "--set", "model.fusion_refine=add"],
     "concat": ["--mode", "stereo", "--set", "model.fusion_rpn=concat", "--set", "model.fusion_refine=concat"],
@@ -75,11 +91,32 @@ def without_model_sets(argv: list) -> list:
     return out
 
 
+SUMMARY = (("3d", "0.5", "AP_3D@0.5"), ("3d", "0.3", "AP_3D@0.3"), ("bev", "0.5", "AP_BEV@0.5"),
+           ("loc", "1.0", "AP_LOC@1m"))
+
+
+def seed_summary(results: dict, rows: list, seeds: list, key: str = "R11") -> str:
+    """Markdown: per row, moderate AP of each seed and mean +- std (population) over seeds."""
+    head = "| row | seeds | " + " | ".join(f"{label} mod: per seed; mean +- std" for _, _, label in SUMMARY) + " |"
+    lines = [head, "|---|---|" + "---|" * len(SUMMARY)]
+    for name in rows:
+        have = [s for s in seeds if f"{name}_s{s}" in results]
+        if not have:
+            continue
+        cells = []
+        for metric, t, _ in SUMMARY:
+            v = np.array([results[f"{name}_s{s}"]["Car"][metric][t][key]["moderate"] for s in have])
+            cells.append(" / ".join(f"{x:.2f}" for x in v) + f"; {v.mean():.2f} +- {v.std():.2f}")
+        lines.append(f"| {name} | {','.join(map(str, have))} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--rows", default="mono,stereo")
+    ap.add_argument("--seeds", default=None, help="comma-separated seeds: each row once per seed, mean +- std")
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--split", default="train")
     ap.add_argument("--val-split", default="val")
@@ -90,11 +127,16 @@ def main() -> None:
     tlnet = [sys.executable, "-m", "tlnet"]
     out = Path(args.out)
     results, timing = {}, {}
-    for name in args.rows.split(","):
-        run_dir = out / name
+    seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [None]
+    runs = [(name, seed) for seed in seeds for name in args.rows.split(",")]  # every row's seed 0 first
+    for name, seed in runs:
+        key = name if seed is None else f"{name}_s{seed}"
+        run_dir = out / key
         ckpt, ev = run_dir / "final.pt", run_dir / "eval.json"
         if not (ckpt.exists() and ev.exists()):
             extra = sum((["--set", s] for s in args.overrides), [])
+            if seed is not None:
+                extra += ["--set", f"train.seed={seed}"]
             if args.threads:
                 extra += ["--set", f"train.threads={args.threads}"]
             row = ROWS[name] + extra
@@ -108,10 +150,12 @@ def main() -> None:
             run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),
                          "--result-dir", str(run_dir / "results"),
                          "--split", str(Path(args.data) / "ImageSets" / f"{args.val_split}.txt"), "--json", str(ev)])
-            timing[name] = {"train_s": round(t_train), "infer_s": round(t_infer)}
-        results[name] = json.loads(ev.read_text())
+            timing[key] = {"train_s": round(t_train), "infer_s": round(t_infer)}
+        results[key] = json.loads(ev.read_text())
     print(f"\nCar, {args.val_split} split, R11 (easy / moderate / hard)\n")
     print(paper_tables(results) + "\n")
+    if args.seeds:
+        print(seed_summary(results, args.rows.split(","), seeds) + "\n")
     if timing:
         print("wall time (s): " + json.dumps(timing))
 

@@ -49,3 +49,17 @@ def test_bad_flip_probability_and_coherence_pool_are_rejected():
                      ("model.score_threshold=-1", "score_threshold"), ("model.fused_maps=centred", "fused_maps")):
         with pytest.raises(TLNetError, match=key):
             make_config("cpu", [bad])
+
+
+def test_cpu_preset_gives_mono_its_own_30_minute_schedule():
+    from tlnet.config import CPU_MONO_ITERS, CPU_STEREO_ITERS
+
+    stereo, mono = make_config("cpu", mode="stereo"), make_config("cpu", mode="mono")
+    assert (stereo.model.image_width, stereo.model.image_height) == (832, 256)
+    assert stereo.train.stage_iters == CPU_STEREO_ITERS and mono.train.stage_iters == CPU_MONO_ITERS
+    assert sum(CPU_MONO_ITERS) > sum(CPU_STEREO_ITERS)
+    # an explicit schedule wins (mono at stereo's iteration count), and other presets are untouched
+    eq = make_config("cpu", ["train.stage_iters=400,800,3000,400"], mode="mono")
+    assert eq.train.stage_iters == CPU_STEREO_ITERS
+    assert make_config("demo", mode="mono").train.stage_iters == make_config("demo", mode="stereo").train.stage_iters
+    assert make_config("demo").model.image_width == 416

@@ -239,3 +239,20 @@ def test_plane_helpers():
     assert height_above_plane(plane, np.array([0, 1.65 - 0.5, 5.0])) == pytest.approx(0.5)
     with pytest.raises(ValueError):
         normalize_plane([0, 0, 0, 1])
+
+
+def test_slide_along_ray_by_hand():
+    from tlnet.geometry import camera_center, project_points, slide_along_ray
+
+    P = np.array([[700.0, 0, 600, 0], [0, 700.0, 180, 0], [0, 0, 1, 0]])  # camera at the origin
+    box = np.array([[2.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.4]])
+    out = slide_along_ray(box, P, 10.0)
+    np.testing.assert_allclose(out[0], [3.0, 2.475, 30.0, 1.5, 1.6, 3.9, 0.4])
+    # a camera off the origin (KITTI's camera 2 sits at x = -0.062): the bottom centre keeps its pixel
+    P2 = np.array([[721.5377, 0, 609.5593, 44.85728], [0, 721.5377, 172.854, 0.2163791], [0, 0, 1, 0.002745884]])
+    c = camera_center(P2)
+    np.testing.assert_allclose(P2 @ np.append(c, 1.0), 0, atol=1e-9)
+    moved = slide_along_ray(np.repeat(box, 2, 0), P2, np.array([-1.0, 4.0]))
+    np.testing.assert_allclose(moved[:, 2], [19.0, 24.0])
+    np.testing.assert_allclose(project_points(moved[:, :3], P2), project_points(np.repeat(box[:, :3], 2, 0), P2),
+                               atol=1e-9)

@@ -355,3 +355,36 @@ def test_nms_topk_equals_full_nms_prefix():
     # with distinct scores it is torchvision's NMS itself
     scores = torch.from_numpy(rng.permutation(len(boxes))).float()
     torch.testing.assert_close(nms_topk(boxes, scores, 0.3, 50), nms(boxes, scores, 0.3)[:50])
+
+
+# ------------------------------------------------------------------ depth correction (issue 15)
+def test_depth_jitter_slides_ground_truths_along_the_left_ray(scene):
+    cfg = make_config("tiny", ["model.refine_jitter_copies=3", "model.refine_depth_jitter=2.0"])
+    model = TLNet(cfg.model)
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
+    boxes, src = model.depth_jitter(inp.gt_boxes, inp, np.random.default_rng(0))
+    assert boxes.shape == (6, 7) and src.tolist() == [0, 0, 0, 1, 1, 1]
+    dz = boxes[:, 2] - CARS[src, 2]
+    assert np.all(np.abs(dz) <= 2.0) and np.all(np.abs(dz) > 0)
+    # the left image of the bottom centre does not move; sizes and yaw are kept
+    uv, _ = project_points(boxes[:, :3], P2_KITTI, return_depth=True)
+    uv0, _ = project_points(CARS[src, :3], P2_KITTI, return_depth=True)
+    np.testing.assert_allclose(uv, uv0, atol=1e-6)
+    np.testing.assert_array_equal(boxes[:, 3:], CARS[src, 3:])
+    none = TLNet(make_config("tiny", ["model.refine_jitter_copies=0"]).model)
+    assert len(none.depth_jitter(inp.gt_boxes, inp, np.random.default_rng(0))[0]) == 0
+
+
+def test_slid_copies_train_the_box_regression_whatever_their_iou(scene):
+    # no proposal can be a positive (IoU >= 1.01): without the slid copies the regression has
+    # nothing to learn from, with them it learns to bring every copy back to its car
+    ds = KittiDataset(scene, "train", stereo=True)
+    losses = {}
+    for copies in (0, 4):
+        cfg = make_config("tiny", ["model.refine_pos_iou=1.01", f"model.refine_jitter_copies={copies}"])
+        torch.manual_seed(0)
+        model = TLNet(cfg.model)
+        model.train()
+        out = model.forward_train(make_input(ds[0], cfg.model), 3, np.random.default_rng(0))
+        losses[copies] = float(out["refine_box"].detach())
+    assert losses[0] == 0.0 and losses[4] > 0.01

@@ -132,9 +132,9 @@ def _labelled(frame):
 def test_boxes_cover_pixels_and_match_projection(index):
     frame = render_frame(index, seed=11, width=W, height=H)
     boxes = frame.scene.boxes
-    # every object stands on this frame's ground plane
+    # every object stands on this frame's road (the near plane, bent beyond the break)
     if len(boxes):
-        assert np.allclose(boxes[:, 1], plane_y(frame.plane, boxes[:, 0], boxes[:, 2]))
+        assert np.allclose(boxes[:, 1], frame.scene.ground_y(boxes[:, 0], boxes[:, 2]))
     full, _ = project_box3d_to_2d(boxes, frame.P2)
     for view, P in ((frame.left, frame.P2), (frame.right, frame.P3)):
         unclipped, _ = project_box3d_to_2d(boxes, P)
@@ -327,10 +327,11 @@ def test_bent_road_depth_matches_two_plane_intersection(grade):
 
 
 def test_sampled_bent_roads_carry_their_objects():
-    flat = render_frame(4, seed=13, width=W, height=H)
+    flat = render_frame(4, seed=13, width=W, height=H, road_grade=0.0)
     assert not np.isfinite(flat.scene.road_break) and flat.scene.road_grade == 0.0
-    # road_grade=0 draws nothing: the default dataset is unchanged
-    same = render_frame(4, seed=13, width=W, height=H, road_grade=0.0)
+    # road_grade=0 draws nothing more than a flat road needs: the images do not depend on the
+    # plane estimate (its own random stream)
+    same = render_frame(4, seed=13, width=W, height=H, road_grade=0.0, plane_error=0.0)
     assert np.array_equal(flat.left.image, same.left.image)
     grades = []
     for index in range(6):
@@ -370,3 +371,35 @@ def test_wider_baseline_moves_the_right_camera_only(tmp_path):
     calib = read_calib(tmp_path / "wide" / "training" / "calib" / "000000.txt")
     # the written calib carries the baseline to the loader (disparity = f * b / z)
     assert stereo_baseline(calib.P2, calib.P3) == pytest.approx(1.6, abs=1e-6)
+
+
+def test_default_roads_bend_and_planes_are_estimates_with_kitti_like_error(tmp_path):
+    from tlnet.data.synth.scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, estimate_plane
+
+    fr = render_frame(2, seed=13, width=W, height=H)
+    assert 8.0 <= fr.scene.road_break <= 35.0 and 0 < abs(fr.scene.road_grade) <= 2.5 * KITTI_ROAD_GRADE
+    exact = render_frame(2, seed=13, width=W, height=H, plane_error=0.0)
+    # the estimate has a stream of its own: images and labels are those of the exact plane
+    assert np.array_equal(fr.left.image, exact.left.image) and np.array_equal(fr.labels.boxes, exact.labels.boxes)
+    np.testing.assert_array_equal(exact.plane, fr.scene.plane)
+    # only the height is off (no tilt by default), by at most 3 sigma
+    np.testing.assert_allclose(fr.plane[:3], fr.scene.plane[:3], atol=1e-12)
+    assert 0 < abs(fr.plane[3] - fr.scene.plane[3]) <= 3 * KITTI_PLANE_ERROR
+    # the drawn errors have the asked spread
+    rng = np.random.default_rng(0)
+    d = np.array([estimate_plane(DEFAULT_PLANE, rng, 0.1)[3] - 1.65 for _ in range(4000)])
+    assert abs(d.mean()) < 0.01 and d.std() == pytest.approx(0.1, rel=0.05) and np.abs(d).max() <= 0.3 + 1e-12
+    tilted = np.array([estimate_plane(DEFAULT_PLANE, rng, 0.0, 1.0) for _ in range(2000)])
+    assert np.degrees(np.arctan(tilted[:, 2] / -tilted[:, 1])).std() == pytest.approx(1.0, rel=0.1)
+    np.testing.assert_allclose(tilted[:, 3], 1.65 / np.linalg.norm([tilted[:, 0] / tilted[:, 1], np.ones(2000),
+                                                                    tilted[:, 2] / tilted[:, 1]], axis=0), rtol=1e-9)
+    # what is written is the estimate, and the run records its settings
+    stats = generate_dataset(tmp_path / "kl", 1, seed=13, width=64, height=32, workers=1, progress=False,
+                             contact_sheet=False, plane_error=0.05, plane_tilt_error=0.2)
+    assert stats["plane_error"] == 0.05 and stats["plane_tilt_error"] == 0.2
+    written = read_plane(tmp_path / "kl" / "training" / "planes" / "000000.txt")
+    truth = render_frame(0, seed=13, width=64, height=32, plane_error=0.0, road_grade=KITTI_ROAD_GRADE).plane
+    assert not np.allclose(written, truth, atol=1e-4)
+    for bad in ({"plane_error": -0.1}, {"plane_error": 0.9}, {"plane_tilt_error": 9.0}):
+        with pytest.raises(TLNetError, match="plane"):
+            generate_dataset(tmp_path / "bad", 1, width=64, height=32, progress=False, **bad)

@@ -5,8 +5,10 @@ A configuration is a :class:`Config` of nested frozen-free dataclasses
 
 * ``paper``: the paper's setup (VGG-16 widths, 384x1248 input, K = 1024,
   20k/40k/60k/20k iterations, Adam 1e-4 then SGD, L2 5e-3) — a GPU job;
-* ``cpu``: reduced widths, resolution and iterations so that the whole staged schedule
-  runs in under 30 minutes on a 2-core CPU;
+* ``cpu``: reduced widths at 832x256 (two thirds of the paper's width, so two thirds of
+  its disparity pixels), with the longest schedule a stereo run trains in 30 minutes on a
+  2-core CPU, and for ``--mode mono`` a longer schedule of its own that also fills 30
+  minutes (:data:`MODE_SCHEDULES`);
 * ``demo``: the ``cpu`` model with a short schedule, for ``tlnet demo``;
 * ``tiny``: a few-second configuration for tests.
 
@@ -71,6 +73,13 @@ class ModelConfig:
     refine_batch: int = 1024
     refine_pos_fraction: float = 0.5
     add_gt_proposals: bool = True  # training: ground truths join the proposals
+    # training: each ground truth also joins the proposals this many times slid along the
+    # left camera's ray by a depth drawn uniformly from +-refine_depth_jitter metres, and the
+    # box regression always learns to bring these back (whatever their IoU). Without them the
+    # regression sees only proposals of IoU >= refine_pos_iou, whose depth is at most a few
+    # tenths of a metre off, and learns no depth correction (docs/results.md, depth probe).
+    refine_jitter_copies: int = 4
+    refine_depth_jitter: float = 2.0
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
     final_topk: int = 100
@@ -138,7 +147,7 @@ def _cpu() -> Config:
     m.convs_per_block = (1, 1, 2, 2, 2)
     m.batchnorm = True
     m.pyramid_channels = 16
-    m.image_height, m.image_width = 128, 416
+    m.image_height, m.image_width = 256, 832
     m.rpn_topk = 256
     m.rpn_pre_nms = 2000
     m.rpn_fc = 128
@@ -147,11 +156,10 @@ def _cpu() -> Config:
     m.refine_batch = 256
     m.rpn_batch = 256
     m.max_anchors = 12000
-    # keep the paper's geometry roughly in original-image terms at 1/3 of its resolution:
-    # the 1.8-cell radius (57.6 px at 384x1248) would be 0.6 cells of the 4x13 grid; 0.8 is
-    # the smallest radius that always reaches the cell holding the centre (0.71 cells away
-    # at most). A 0.5 m anchor stride keeps the anchors that pass the filter under the cap.
-    m.objectness_radius = 0.8
+    # the paper's 1.8-cell radius is 57.6 px at 384x1248, i.e. 1.2 cells of the 8x26 grid at
+    # 832x256 (the same radius in original-image pixels). A 0.5 m anchor stride keeps the
+    # anchors that pass the filter under the cap.
+    m.objectness_radius = 1.2
     m.anchor_stride = 0.5
     m.dropout = 0.2  # short schedules learn faster with less dropout
     # s_i on the heads' own crops: finer crops (e.g. 1,4 = 28x28 for refinement) scored higher
@@ -159,7 +167,7 @@ def _cpu() -> Config:
     # which breaks the 30-minute budget (docs/results.md)
     m.coherence_pool = (1, 1)
     t = c.train
-    t.stage_iters = (500, 1000, 3400, 500)  # stereo alone on 2 cores: under 30 min (docs/results.md)
+    t.stage_iters = CPU_STEREO_ITERS  # stereo alone on 2 cores: 30 min (docs/results.md)
     t.lr = 1e-3
     t.sgd_lr = 1e-3
     t.weight_decay = 1e-5
@@ -171,10 +179,20 @@ def _cpu() -> Config:
     return c
 
 
+# The cpu schedules, from benchmarks/train_speed.py at 832x256 bf16 on the 2-core machine
+# (docs/results.md, "The cpu preset"): stereo projects to 26 min of steps, mono's own one
+# to 27 (the rest of the 30 minutes goes to loading, checkpoints and validation).
+CPU_STEREO_ITERS = (400, 800, 3000, 400)
+CPU_MONO_ITERS = (800, 1600, 5600, 800)
+# preset -> mode -> stage_iters that replace the preset's own for that mode (before overrides)
+MODE_SCHEDULES = {"cpu": {"mono": CPU_MONO_ITERS}}
+
+
 def _tiny() -> Config:
     c = _cpu()
     c.preset = "tiny"
     m = c.model
+    m.objectness_radius = 0.8
     m.widths = (8, 8, 16, 16, 16)
     m.convs_per_block = (1, 1, 1, 1, 1)
     m.pyramid_channels = 8
@@ -197,7 +215,12 @@ def _tiny() -> Config:
 def _demo() -> Config:
     c = _cpu()
     c.preset = "demo"
-    c.train.stage_iters = (100, 200, 500, 100)  # mono and stereo both train within the demo's 10 minutes
+    # the small input: mono and stereo both train within the demo's 10 minutes
+    c.model.image_height, c.model.image_width = 128, 416
+    # at 416x128 the paper's radius would be 0.6 cells of the 4x13 grid; 0.8 is the smallest
+    # that always reaches the cell holding the centre (0.71 cells away at most)
+    c.model.objectness_radius = 0.8
+    c.train.stage_iters = (100, 200, 500, 100)
     c.train.checkpoint_every = 200
     return c
 
@@ -212,6 +235,8 @@ def make_config(preset: str = "cpu", overrides=(), mode: str | None = None) -> C
     cfg = PRESETS[preset]()
     if mode is not None:
         apply_override(cfg, f"model.mode={mode}")
+    if cfg.model.mode in MODE_SCHEDULES.get(preset, {}):
+        cfg.train.stage_iters = MODE_SCHEDULES[preset][cfg.model.mode]
     for item in overrides:
         apply_override(cfg, item)
     validate(cfg)
@@ -271,6 +296,9 @@ def validate(cfg: Config) -> None:
             raise TLNetError(f"{key} must be one of {', '.join(allowed)}, got '{val}'")
     if len(m.coherence_pool) != 2 or min(m.coherence_pool) < 1:
         raise TLNetError(f"model.coherence_pool needs 2 entries >= 1 (RPN, refinement), got {m.coherence_pool}")
+    if m.refine_jitter_copies < 0 or m.refine_depth_jitter < 0:
+        raise TLNetError("model.refine_jitter_copies and model.refine_depth_jitter must be >= 0, got "
+                         f"{m.refine_jitter_copies} and {m.refine_depth_jitter}")
     for key in ("roi_sampling", "max_anchors", "rpn_pre_nms", "rpn_topk", "final_topk"):
         if getattr(m, key) < 1:
             raise TLNetError(f"model.{key} must be >= 1, got {getattr(m, key)}")
@@ -295,7 +323,8 @@ def validate(cfg: Config) -> None:
 
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
 # trained with this value (not with today's default).
-LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw"},
+LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
+                           "refine_jitter_copies": 0, "refine_depth_jitter": 0.0},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones

@@ -17,10 +17,15 @@ def register(sub) -> None:
                    help="fraction of frames (the last ones) in val.txt (default 0.5)")
     p.add_argument("--width", type=int, default=1242, help="image width (default 1242, KITTI)")
     p.add_argument("--height", type=int, default=375, help="image height (default 375, KITTI)")
-    p.add_argument("--road-grade", type=float, default=0.0,
-                   help="std of the grade change where the road bends ahead (rise per metre, e.g. 0.03): the "
-                        "planes file stays the near road, as KITTI's, so ground contact no longer gives exact depth; "
-                        "default 0: flat roads")
+    p.add_argument("--road-grade", type=float, default=None,
+                   help="std of the grade change where the road bends ahead (rise per metre; default 0.0035, "
+                        "measured on KITTI): the planes file stays the near road, as KITTI's, so ground contact "
+                        "does not give exact depth; 0: flat roads")
+    p.add_argument("--plane-error", type=float, default=None,
+                   help="std of the height error of the written planes (metres; default 0.095, measured on KITTI's "
+                        "planes against its boxes); 0 (with --plane-tilt-error 0): exact planes")
+    p.add_argument("--plane-tilt-error", type=float, default=0.0,
+                   help="std of the pitch and roll error of the written planes (degrees, default 0)")
     p.add_argument("--baseline", type=float, default=None,
                    help="stereo baseline in metres (default KITTI's 0.5327): moves the right camera only, so left "
                         "images and labels stay the same; 1.6 gives the disparities of a 1248-px-wide image at a "
@@ -35,11 +40,15 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..data.synth import format_stats, generate_dataset
     from ..data.synth.camera import KITTI_BASELINE
+    from ..data.synth.scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE
 
     stats = generate_dataset(args.out, args.frames, seed=args.seed, val_fraction=args.val_fraction,
                              width=args.width, height=args.height, workers=args.workers, force=args.force,
-                             progress=not args.no_progress, road_grade=args.road_grade,
-                             baseline=KITTI_BASELINE if args.baseline is None else args.baseline)
+                             progress=not args.no_progress,
+                             road_grade=KITTI_ROAD_GRADE if args.road_grade is None else args.road_grade,
+                             baseline=KITTI_BASELINE if args.baseline is None else args.baseline,
+                             plane_error=KITTI_PLANE_ERROR if args.plane_error is None else args.plane_error,
+                             plane_tilt_error=args.plane_tilt_error)
     print(format_stats(stats))
     print(f"wrote {args.out} (stats.json, contact_sheet.png)")
     return 0

@@ -21,15 +21,16 @@ from .boxes import (
     wrap_angle,
 )
 from .camera import (
-    NEAR_Z, disparity, mirror_projection, project_box3d_to_2d, project_box3d_to_2d_torch, project_points, stereo_baseline,
+    NEAR_Z, camera_center, disparity, mirror_projection, project_box3d_to_2d, project_box3d_to_2d_torch, project_points, slide_along_ray,
+    stereo_baseline,
 )
 from .iou import iou_2d, iou_3d, iou_bev
 from .plane import DEFAULT_PLANE, height_above_plane, mirror_plane, normalize_plane, plane_y
 
 __all__ = [
     "BOX_FIELDS", "DEFAULT_PLANE", "NEAR_Z", "alpha_from_ry", "as_boxes", "bev_axis_aligned",
-    "bev_corners", "box3d_corners", "boxes_from_corners", "disparity", "gravity_center",
+    "bev_corners", "box3d_corners", "boxes_from_corners", "camera_center", "disparity", "gravity_center",
     "height_above_plane", "iou_2d", "iou_3d", "iou_bev", "mirror_boxes", "mirror_plane", "mirror_projection",
     "normalize_plane", "plane_y",
-    "project_box3d_to_2d", "project_box3d_to_2d_torch", "project_points", "ry_from_alpha", "stereo_baseline", "wrap_angle",
+    "project_box3d_to_2d", "project_box3d_to_2d_torch", "project_points", "ry_from_alpha", "slide_along_ray", "stereo_baseline", "wrap_angle",
 ]

@@ -52,6 +52,27 @@ def project_points(points, P, return_depth: bool = False):
     return (uv, depth) if return_depth else uv
 
 
+def camera_center(P) -> np.ndarray:
+    """(3,) optical centre of a 3x4 camera in the reference frame: C = -M^-1 p4."""
+    P = np.asarray(P, dtype=np.float64)
+    return -np.linalg.solve(P[:, :3], P[:, 3])
+
+
+def slide_along_ray(boxes, P, dz) -> np.ndarray:
+    """(N, 7) boxes moved along the ray from camera ``P``'s centre through their bottom
+    centre so that their depth changes by ``dz`` metres (scalar or (N,)): the box that
+    image shows the same way at another depth. Sizes and ry are kept.
+
+    Example: a camera at the origin and a box at (2, 1.65, 20) slid by +10 m goes to
+    (3, 2.475, 30).
+    """
+    b = np.array(boxes, dtype=np.float64).reshape(-1, 7)
+    c = camera_center(P)
+    scale = (b[:, 2] + np.asarray(dz, dtype=np.float64) - c[2]) / (b[:, 2] - c[2])
+    b[:, :3] = c + (b[:, :3] - c) * scale[:, None]
+    return b
+
+
 def stereo_baseline(P2, P3) -> float:
     """Baseline in metres between the cameras of P2 and P3: (P2[0,3] - P3[0,3]) / P2[0,0]."""
     P2 = np.asarray(P2, dtype=np.float64)

@@ -27,7 +27,7 @@ from torchvision.ops import nms, roi_align
 
 from ..config import ModelConfig
 from ..geometry import (
-    mirror_boxes, mirror_plane, mirror_projection, project_box3d_to_2d, project_box3d_to_2d_torch,
+    mirror_boxes, mirror_plane, mirror_projection, project_box3d_to_2d, project_box3d_to_2d_torch, slide_along_ray,
 )
 from . import precision as amp
 from .anchors import (
@@ -433,24 +433,48 @@ class TLNet(nn.Module):
                 pos, neg = np.zeros(len(props), bool), np.ones(len(props), bool)
             pos_idx, neg_idx = _sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
+            # ground truths slid along the left ray (depth errors the left image alone barely
+            # shows): box regression rows only, each against its own ground truth; the
+            # classification keeps the proposals' distribution
+            jitter, jitter_gt = self.depth_jitter(gt, inp, rng)
+            reg_boxes = np.concatenate([props[pos_idx], jitter], axis=0)
+            reg_gt = np.concatenate([best[pos_idx] if len(gt) else np.zeros(0, np.int64), jitter_gt])
         if len(sel) == 0:
             losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
             return losses
         with self._part("refinement RoIAlign + fusion"):
-            x = self.roi_features(feat, props[sel], inp, "refine")
+            x = self.roi_features(feat, np.concatenate([props[sel], jitter], axis=0), inp, "refine")
         with self._part("refinement head + loss"):
             cls, box, ori = self.run_head(self.refine, x)
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
-            losses["refine_cls"] = _balanced_ce(cls, labels)
-            if len(pos_idx):
-                t = torch.from_numpy(encode_refine(props[pos_idx], gt[best[pos_idx]], cfg.orientation)).float()
+            losses["refine_cls"] = _balanced_ce(cls[: len(sel)], labels)
+            if len(reg_boxes):
+                t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation)).float()
                 t = t.to(self.device)
-                losses["refine_box"] = REFINE_BOX_WEIGHT * _smooth_l1(box[: len(pos_idx)], t[:, :6])
-                losses["refine_ori"] = REFINE_ORI_WEIGHT * _smooth_l1(ori[: len(pos_idx)], t[:, 6:])
+                # rows of x: the sampled positives first, the slid copies last
+                rows = torch.from_numpy(np.concatenate([np.arange(len(pos_idx)), len(sel) + np.arange(len(jitter))]))
+                rows = rows.to(self.device)
+                losses["refine_box"] = REFINE_BOX_WEIGHT * _smooth_l1(box[rows], t[:, :6])
+                losses["refine_ori"] = REFINE_ORI_WEIGHT * _smooth_l1(ori[rows], t[:, 6:])
             else:
                 losses.update(refine_box=zero, refine_ori=zero)
         return losses
+
+    def depth_jitter(self, gt: np.ndarray, inp: FrameInput, rng: np.random.Generator) -> tuple:
+        """Training proposals that are ground truths at the wrong depth: ``refine_jitter_copies``
+        per box, slid along the left camera's ray (the box looks the same in the left image)
+        by a depth uniform in +-``refine_depth_jitter`` m, kept in front of the camera.
+
+        Returns ((G * copies, 7) boxes, (G * copies,) index of each one's ground truth)."""
+        cfg = self.cfg
+        k = cfg.refine_jitter_copies
+        if k == 0 or cfg.refine_depth_jitter <= 0 or len(gt) == 0:
+            return np.zeros((0, 7)), np.zeros(0, np.int64)
+        src = np.repeat(np.arange(len(gt)), k)
+        dz = rng.uniform(-cfg.refine_depth_jitter, cfg.refine_depth_jitter, len(src))
+        dz = np.maximum(dz, cfg.anchor_min_depth - gt[src, 2])  # never behind the nearest anchor depth
+        return slide_along_ray(gt[src], inp.P2, dz), src
 
     @torch.no_grad()
     def predict(self, inp: FrameInput) -> dict:

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...geometry.camera import camera_center  # noqa: F401  (re-exported: the renderer's cameras)
+
 KITTI_WIDTH, KITTI_HEIGHT = 1242, 375
 KITTI_F = 721.5377
 KITTI_CX, KITTI_CY = 609.5593, 172.854
@@ -80,12 +82,6 @@ def make_calib(width: int = KITTI_WIDTH, height: int = KITTI_HEIGHT, baseline: f
         "Tr_velo_to_cam": _TR_VELO_TO_CAM.copy(),
         "Tr_imu_to_velo": _TR_IMU_TO_VELO.copy(),
     }
-
-
-def camera_center(P) -> np.ndarray:
-    """(3,) optical centre of a 3x4 camera in the reference frame: C = -M^-1 p4."""
-    P = np.asarray(P, dtype=np.float64)
-    return -np.linalg.solve(P[:, :3], P[:, 3])
 
 
 def pixel_rays(P, width: int, height: int) -> np.ndarray:

@@ -34,7 +34,7 @@ from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, atomic_write_text, format_calib, format_plane, write_labels
 from .camera import KITTI_BASELINE, KITTI_HEIGHT, make_calib
 from .render import View, render_view
-from .scene import Scene, sample_scene
+from .scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, Scene, estimate_plane, sample_scene
 
 OCCLUSION_THRESHOLDS = (0.8, 0.4)  # visible fraction >= 0.8 -> 0, >= 0.4 -> 1, else 2
 DONTCARE_MAX_DEPTH = 65.0
@@ -79,7 +79,8 @@ class SynthFrame:
 
     @property
     def plane(self) -> np.ndarray:
-        return self.scene.plane
+        """The plane written to ``planes/`` (an estimate; ``scene.plane`` is the true near road)."""
+        return self.scene.written_plane
 
 
 def occlusion_level(visible_fraction) -> np.ndarray:
@@ -144,14 +145,20 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
 
 
 def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375,
-                 road_grade: float = 0.0, baseline: float = KITTI_BASELINE) -> SynthFrame:
+                 road_grade: float = KITTI_ROAD_GRADE, baseline: float = KITTI_BASELINE,
+                 plane_error: float = KITTI_PLANE_ERROR, plane_tilt_error: float = 0.0) -> SynthFrame:
     """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes).
 
     The scene depends on (seed, index, road_grade) only: ``baseline`` moves the right
-    camera, so the left image and the labels are the same for every baseline.
+    camera, so the left image and the labels are the same for every baseline, and the
+    plane estimate (``plane_error`` metres, ``plane_tilt_error`` degrees) is drawn from
+    a stream of its own, so it changes only ``planes/``.
     """
     calib = make_calib(width, height, baseline)
     scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade)
+    if plane_error > 0 or plane_tilt_error > 0:
+        rng = np.random.default_rng([int(seed), int(index), PLANE_ERROR_STREAM])
+        scene.plane_estimate = estimate_plane(scene.plane, rng, plane_error, plane_tilt_error)
     return render_scene(scene, width, height, calib)
 
 
@@ -188,8 +195,8 @@ def _label_summary(labels: Objects) -> list:
 
 
 def _work(job):
-    root, index, seed, width, height, road_grade, baseline = job
-    frame = render_frame(index, seed, width, height, road_grade, baseline)
+    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error = job
+    frame = render_frame(index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error)
     write_frame(root, f"{index:06d}", frame)
     return index, _label_summary(frame.labels)
 
@@ -250,8 +257,9 @@ def _prepare_out(out: Path, force: bool) -> None:
 
 def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5, width: int = 1242,
                      height: int = 375, workers: int | None = None, force: bool = False,
-                     progress: bool = True, contact_sheet: bool = True, road_grade: float = 0.0,
-                     baseline: float = KITTI_BASELINE) -> dict:
+                     progress: bool = True, contact_sheet: bool = True, road_grade: float = KITTI_ROAD_GRADE,
+                     baseline: float = KITTI_BASELINE, plane_error: float = KITTI_PLANE_ERROR,
+                     plane_tilt_error: float = 0.0) -> dict:
     """Write a synthetic stereo dataset in the KITTI object layout.
 
     Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
@@ -263,8 +271,11 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     Args:
         workers: processes (default ``os.cpu_count()``); 1 renders in this process.
         force: overwrite a non-empty ``out`` (only this generator's files are removed).
-        road_grade: std of the grade change where the road bends (rise per metre,
-            e.g. 0.03); 0 keeps every road flat (see :func:`sample_scene`).
+        road_grade: std of the grade change where the road bends (rise per metre;
+            default KITTI-like 0.0035); 0 keeps every road flat (see :func:`sample_scene`).
+        plane_error, plane_tilt_error: std of the error of the written plane's height
+            (metres, default KITTI-like 0.095) and tilt (degrees, default 0); both 0:
+            ``planes/`` holds the exact near road (see :func:`estimate_plane`).
         baseline: stereo baseline in metres (default KITTI's 0.5327); only P3 and
             the right images depend on it (see :func:`make_calib`).
 
@@ -287,11 +298,15 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         raise TLNetError(f"--road-grade must be in [0, 0.2] (rise per metre), got {road_grade}")
     if not 0.05 <= float(baseline) <= 5.0:
         raise TLNetError(f"--baseline must be in [0.05, 5] metres, got {baseline}")
+    if not 0.0 <= float(plane_error) <= 0.5:
+        raise TLNetError(f"--plane-error must be in [0, 0.5] metres, got {plane_error}")
+    if not 0.0 <= float(plane_tilt_error) <= 5.0:
+        raise TLNetError(f"--plane-tilt-error must be in [0, 5] degrees, got {plane_tilt_error}")
     out = Path(out)
     _prepare_out(out, force)
     frames = int(frames)
-    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline))
-            for i in range(frames)]
+    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline),
+             float(plane_error), float(plane_tilt_error)) for i in range(frames)]
     per_frame: list = [None] * frames
     start = time.perf_counter()
     bar = None
@@ -327,6 +342,8 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     stats = summarise(per_frame, width, height, int(seed), n_train)
     stats["road_grade"] = float(road_grade)
     stats["baseline"] = round(float(baseline), 5)
+    stats["plane_error"] = float(plane_error)
+    stats["plane_tilt_error"] = float(plane_tilt_error)
     atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
     if contact_sheet:
         # show busy frames: the first four with at least two labelled cars
@@ -404,7 +421,9 @@ def format_stats(stats: dict) -> str:
     """Human-readable summary lines of :func:`generate_dataset`'s result."""
     lines = [f"frames: {stats['frames']} (train {stats['train']}, val {stats['val']}), "
              f"{stats['width']}x{stats['height']}, seed {stats['seed']}"
-             + (f", road grade sigma {stats['road_grade']}" if stats.get("road_grade") else "")
+             + (f", road grade sigma {stats['road_grade']}" if stats.get("road_grade") else ", flat roads")
+             + (f", plane error {stats['plane_error']} m" if stats.get("plane_error") else ", exact planes")
+             + (f" / {stats['plane_tilt_error']} deg" if stats.get("plane_tilt_error") else "")
              + (f", baseline {stats['baseline']} m"
                 if abs(stats.get("baseline", KITTI_BASELINE) - KITTI_BASELINE) > 1e-4 else "")]
     if "seconds" in stats:

@@ -90,7 +90,10 @@ class Scene:
             > 0 uphill): a vertical curve, as real roads have. The planes file still
             holds ``plane``, fitted near the car as KITTI's planes are, so a monocular
             model that reads depth from where a car meets the road is misled beyond the
-            break, while disparity is not. inf / 0: a flat road (the default).
+            break, while disparity is not. inf / 0: a flat road.
+        plane_estimate: (4,) the plane written to ``planes/``: ``plane`` as a plane fit
+            would estimate it, with a height (and optionally tilt) error
+            (:func:`estimate_plane`); None: ``plane`` itself (an exact plane).
     """
 
     objects: list
@@ -101,6 +104,12 @@ class Scene:
     seed: tuple = (0,)
     road_break: float = float("inf")
     road_grade: float = 0.0
+    plane_estimate: np.ndarray | None = None
+
+    @property
+    def written_plane(self) -> np.ndarray:
+        """(4,) the plane a model is given (``planes/``): the estimate, else the true near road."""
+        return self.plane.copy() if self.plane_estimate is None else self.plane_estimate.copy()
 
     @property
     def boxes(self) -> np.ndarray:
@@ -235,6 +244,30 @@ def _walls_x(bg: Background):
     right = [w["x"] for w in bg.walls if w["side"] > 0]
     # open sides (no building row): objects stay within 8 m of the road edge
     return (left[0] if left else bg.road_x - bg.road_half - 8.0), (right[0] if right else bg.road_x + bg.road_half + 8.0)
+
+
+# KITTI-like defaults, measured on the real frames of shared/data/kitti_samples (docs/synthetic.md,
+# "How far KITTI's planes are from its boxes"): bottoms of labelled boxes lie 0.095 m (std) off
+# the planes file within 30 m of the car, and the spread grows with depth as a vertical curve of 0.35 %
+# (std of the grade change) beyond the break would make it.
+KITTI_PLANE_ERROR = 0.095  # m, std of the planes file's height error
+KITTI_ROAD_GRADE = 0.0035  # std of the grade change where the road bends
+PLANE_ERROR_STREAM = 7  # frame_rng(seed, index) extended by this: the estimate has its own draws
+
+
+def estimate_plane(plane, rng, height_error: float, tilt_error_deg: float = 0.0) -> np.ndarray:
+    """``plane`` as an estimate of it: the camera height off by N(0, height_error) metres
+    and, with ``tilt_error_deg``, pitch and roll off by N(0, tilt_error_deg) degrees, each
+    clipped at 3 sigma. Nothing is drawn for a zero sigma."""
+    a, b, c, d = (float(v) for v in normalize_plane(plane))
+    if height_error > 0:
+        d += float(np.clip(rng.normal(0.0, height_error), -3 * height_error, 3 * height_error))
+    if tilt_error_deg > 0:
+        t = np.radians(tilt_error_deg)
+        # a small rotation of the normal (about x: pitch, about z: roll), b < 0 kept
+        c += -b * float(np.clip(rng.normal(0.0, t), -3 * t, 3 * t))
+        a += -b * float(np.clip(rng.normal(0.0, t), -3 * t, 3 * t))
+    return normalize_plane([a, b, c, d])
 
 
 # where the road bends when it is not flat (``sample_scene(road_grade=...)``): metres ahead
