@@ -23,12 +23,12 @@ Every reader raises :class:`tlnet.errors.TLNetError` naming the file (and line).
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_write_text  # noqa: F401  (re-exported: label and calib writers)
 from ..errors import TLNetError
 from ..geometry.plane import normalize_plane
 
@@ -221,15 +221,6 @@ def write_labels(path, objects: Objects) -> None:
         for i in range(len(objects))
     ]
     atomic_write_text(path, "".join(line + "\n" for line in lines))
-
-
-def atomic_write_text(path, text: str) -> None:
-    """Write text to ``path`` through a temporary file and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4), "R0_rect": (3, 3),
