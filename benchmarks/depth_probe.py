@@ -2,9 +2,9 @@
 
 Usage:
     python benchmarks/depth_probe.py --checkpoint C --data ROOT [--split val] [--frames 200]
-        [--shifts -4,-3,-2,-1,-0.5,0,0.5,1,2,3,4] [--plot depth_probe.png]
+        [--shifts=-4,-3,-2,-1,-0.5,0,0.5,1,2,3,4] [--max-depth 50] [--plot depth_probe.png]
 
-Every labelled Car of the frames (moderate or easier, nearer than 50 m) is moved along
+Every labelled Car of the frames (moderate or easier, nearer than ``--max-depth`` m) is moved along
 the left camera's ray through its centre by each shift (metres of depth; the left image
 of the box barely changes, its right image moves by the change of disparity), and the
 trained model scores the moved box:
@@ -56,6 +56,7 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--shifts", default="-4,-3,-2,-1,-0.5,0,0.5,1,2,3,4")
+    ap.add_argument("--max-depth", type=float, default=50.0, help="cars nearer than this (m; default 50)")
     ap.add_argument("--plot", default=None)
     args = ap.parse_args()
     shifts = [float(s) for s in args.shifts.split(",")]
@@ -70,7 +71,7 @@ def main() -> None:
             frame = ds[i]
             cars = frame.labels.of_type("Car")
             keep = in_difficulty(cars.box2d[:, 3] - cars.box2d[:, 1], cars.occluded, cars.truncated, "moderate")
-            keep &= cars.boxes[:, 2] < 50.0
+            keep &= cars.boxes[:, 2] < args.max_depth
             if not keep.any():
                 continue
             gt = cars.boxes[keep]
@@ -100,7 +101,7 @@ def main() -> None:
     keys = ["refine p", "rpn p", "dz after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
     means = {k: sums[k] / max(count, 1) for k in keys if k in sums}
     means["dz after"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_after])
-    print(f"{args.checkpoint}: {cfg.model.mode}, {count} cars (moderate, z < 50 m) of {min(args.frames, len(ds))} "
+    print(f"{args.checkpoint}: {cfg.model.mode}, {count} cars (moderate, z < {args.max_depth:g} m) of {min(args.frames, len(ds))} "
           f"{args.split} frames")
     print("| shift (m) | " + " | ".join(keys) + " |")
     print("|---" * (len(keys) + 1) + "|")

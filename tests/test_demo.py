@@ -1,12 +1,68 @@
 """The demo pipeline end to end at toy size (the real demo's budget is measured in docs/results.md)."""
 
+import csv
 import json
 
-from tlnet.cli import main
+import numpy as np
+import torch
 
+from tlnet.cli import main
+from tlnet.data.dataset import KittiDataset
+from tlnet.geometry import gravity_center, project_points
+from tlnet.inference import load_model
+from tlnet.model.detector import CELL, TLNet, make_input
+
+# stage 1 (objectness only) is the cheap one: its few extra iterations make the learning check robust
 TOY = ["model.widths=8,8,16,16,16", "model.convs_per_block=1,1,1,1,1", "model.pyramid_channels=8",
        "model.image_height=64", "model.image_width=192", "model.rpn_fc=16", "model.refine_fc=16",
-       "train.stage_iters=2,2,2,2"]
+       "train.stage_iters=10,2,2,2"]
+
+
+def objectness_fit(model, ds, cfg):
+    """(mean objectness loss, mean probability at the pool5 cells of the ground-truth centres
+    minus the mean elsewhere) of a model over the frames it trains on (those with a car),
+    each as it is and mirrored (the flip augmentation). The cells are found here by hand:
+    the gravity centre projected with P2, scaled to the input, divided by the cell size."""
+    losses, gaps = [], []
+    with torch.no_grad():
+        for i in range(len(ds)):
+            inp = make_input(ds[i], cfg.model)
+            if not len(inp.gt_boxes):
+                continue
+            for x in (inp, inp.flip()):
+                logits = model.features(x)[2]
+                losses.append(float(model.objectness_loss(logits, x)))
+                prob = torch.softmax(logits, 1)[0, 1].numpy()
+                uv = project_points(gravity_center(x.gt_boxes), x.P2) * np.divide(model.input_size, x.image_size)
+                cells = np.zeros(prob.shape, bool)
+                cells[np.clip(uv[:, 1] // CELL, 0, prob.shape[0] - 1).astype(int),
+                      np.clip(uv[:, 0] // CELL, 0, prob.shape[1] - 1).astype(int)] = True
+                gaps.append(prob[cells].mean() - prob[~cells].mean())
+    assert len(losses) >= 2, "no training frame with a car"
+    return float(np.mean(losses)), float(np.mean(gaps))
+
+
+def assert_learned(run_dir, data):
+    """The trained model fits its training frames better than its own initialisation (the
+    seed-fixed untrained model the run started from), and every part of it was trained."""
+    trained, cfg = load_model(run_dir / "final.pt", "cpu")
+    torch.manual_seed(cfg.train.seed)
+    untrained = TLNet(cfg.model).eval()
+    untrained.set_precision(trained.precision, trained.channels_last, notice=False)  # the same arithmetic
+    ds = KittiDataset(data, "train", stereo=cfg.model.mode == "stereo")
+    loss0, gap0 = objectness_fit(untrained, ds, cfg)
+    loss1, gap1 = objectness_fit(trained, ds, cfg)
+    # measured: loss 1.8 -> 0.9 (mono), 2.1 -> 0.9 (stereo); gap -0.08 -> 0.35, -0.04 -> 0.26
+    assert loss1 < 0.8 * loss0, (cfg.model.mode, loss0, loss1)
+    assert gap1 > gap0 + 0.1 and gap1 > 0.1, (cfg.model.mode, gap0, gap1)
+    before = dict(untrained.named_parameters())
+    for name, value in trained.named_parameters():
+        assert not torch.equal(value, before[name]), f"{cfg.model.mode}: {name} never changed"
+    # the losses were logged, through the last stage
+    with open(run_dir / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and int(rows[-1]["iteration"]) == sum(cfg.train.stage_iters) and rows[-1]["stage"] == "4"
+    assert all(np.isfinite(float(rows[-1][k])) for k in ("objectness", "rpn_cls", "refine_cls", "refine_box"))
 
 
 def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
@@ -21,6 +77,7 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         res = json.loads((out / mode / "eval.json").read_text())
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3
         assert (out / mode / "final.pt").exists()
+        assert_learned(out / mode, out / "data")
     pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
     assert any(p.endswith("_stereo.png") for p in pictures) and any(p.endswith("_mono.png") for p in pictures)
     assert any(p.endswith("_coherence.png") for p in pictures) and "coherence score s_i" in report

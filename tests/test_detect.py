@@ -1,5 +1,7 @@
 """``tlnet detect``: one stereo pair (or one image) in, KITTI detections and a picture out."""
 
+import math
+
 import numpy as np
 import pytest
 from PIL import Image
@@ -111,3 +113,110 @@ def test_detect_runs_on_real_kitti_000107(kitti_samples, checkpoints, tmp_path):
     assert main(["detect"] + args + ["--checkpoint", str(checkpoints["stereo"]), "--out", str(tmp_path)]) == 0
     _check_result(tmp_path / "000107.txt")
     assert (tmp_path / "000107.png").stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------ known answers
+
+def _detect_args(scene, ckpt, out, *extra):  # noqa: F811
+    plane = scene / "training" / "planes" / "000000.txt"
+    return ["detect"] + _pair(scene) + ["--plane", str(plane), "--checkpoint", str(ckpt), "--device", "cpu",
+                                        "--out", str(out), *extra]
+
+
+def test_detect_writes_what_predict_frame_finds(scene, checkpoints, tmp_path, capsys):  # noqa: F811
+    from tlnet.data import KittiDataset
+    from tlnet.inference import load_model, predict_frame
+
+    assert main(_detect_args(scene, checkpoints["stereo"], tmp_path)) == 0
+    got = read_labels(tmp_path / "000000.txt", require_score=True)
+    model, _ = load_model(checkpoints["stereo"], "cpu")
+    want = predict_frame(model, KittiDataset(scene, ["000000"], stereo=True)[0])
+    assert len(got) == len(want) > 0
+    assert f"{len(want)} detections" in capsys.readouterr().out
+    # the file holds 2 decimals (score 4): equal up to that rounding
+    np.testing.assert_allclose(got.boxes, want.boxes, atol=0.005 + 1e-9)
+    np.testing.assert_allclose(got.box2d, want.box2d, atol=0.005 + 1e-9)
+    np.testing.assert_allclose(got.alpha, want.alpha, atol=0.005 + 1e-9)
+    np.testing.assert_allclose(got.score, want.score, atol=5e-5 + 1e-9)
+    assert got.types == want.types
+
+
+def _hand_box2d(box, P, width=1242, height=375):
+    """The 2D box of a 3D box by hand: its 8 corners (x +- l/2, z +- w/2 turned by ry
+    about the y axis; y and y - h), projected with P, min/max, clipped to the image."""
+    x, y, z, h, w, l, ry = box
+    uv = []
+    for a in (l / 2, -l / 2):
+        for c in (w / 2, -w / 2):
+            for top in (0.0, -h):
+                X, Y, Z = x + a * math.cos(ry) + c * math.sin(ry), y + top, z - a * math.sin(ry) + c * math.cos(ry)
+                assert Z > 0.1  # every corner in front: no near-plane clipping in this check
+                s = P @ [X, Y, Z, 1.0]
+                uv.append(s[:2] / s[2])
+    u, v = np.array(uv).T
+    return [min(max(u.min(), 0), width - 1), min(max(v.min(), 0), height - 1),
+            min(max(u.max(), 0), width - 1), min(max(v.max(), 0), height - 1)]
+
+
+def test_detect_result_file_holds_the_models_boxes_and_their_p2_projection(scene, checkpoints, tmp_path,  # noqa: F811
+                                                                         monkeypatch, capsys):
+    from tlnet.model.detector import TLNet
+
+    boxes = np.array([
+        [2.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.3],     # in view
+        [0.0, 1.65, -10.0, 1.5, 1.6, 3.9, 0.0],    # behind the camera: no image, not written
+        [-6.0, 1.65, 8.0, 1.5, 1.6, 3.9, 1.0],     # crosses the left image border: clipped at u = 0
+    ])
+    # the last scores below --min-score: not drawn, but every detection is written
+    scores = np.array([0.91234, 0.8, 0.1])
+    monkeypatch.setattr(TLNet, "predict", lambda self, inp: {"boxes": boxes.copy(), "scores": scores.copy()})
+    assert main(_detect_args(scene, checkpoints["stereo"], tmp_path)) == 0
+    lines = (tmp_path / "000000.txt").read_text().splitlines()
+    assert len(lines) == 2 and all(line.startswith("Car -1.00 -1 ") for line in lines)
+    assert lines[0] == "Car -1.00 -1 0.20 608.12 177.91 758.19 236.63 1.50 1.60 3.90 2.00 1.65 20.00 0.30 0.9123"
+    got = read_labels(tmp_path / "000000.txt", require_score=True)
+    np.testing.assert_allclose(got.boxes, boxes[[0, 2]], atol=1e-9)  # exact in 2 decimals
+    np.testing.assert_allclose(got.score, [0.9123, 0.1], atol=1e-9)
+    # alpha = ry - atan2(x, z): 0.3 - atan2(2, 20) = 0.2003; 1.0 - atan2(-6, 8) = 1.6435
+    np.testing.assert_allclose(got.alpha, [0.20, 1.64], atol=1e-9)
+    for written, box in zip(got.box2d, boxes[[0, 2]]):
+        np.testing.assert_allclose(written, _hand_box2d(box, P2_KITTI), atol=0.005 + 1e-9)
+    assert got.box2d[1, 0] == 0.0  # the second box really is clipped
+    out = capsys.readouterr().out
+    assert "2 detections" in out and "score 0.91  x 2.0 y 1.6 z 20.0 m" in out
+
+
+# ------------------------------------------------------------------ --force
+
+def test_detect_refuses_to_replace_results_without_force(scene, checkpoints, tmp_path, capsys,  # noqa: F811
+                                                         monkeypatch):
+    import tlnet.inference as inference
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "000000.txt").write_bytes(b"old result\n")
+    (out / "000000.png").write_bytes(b"old picture")
+    (out / "other.txt").write_bytes(b"another frame\n")
+    # the refusal comes before the (slow) model load
+    with monkeypatch.context() as m:
+        m.setattr(inference, "load_model", lambda *a, **k: pytest.fail("loaded the model before refusing"))
+        assert main(_detect_args(scene, checkpoints["stereo"], out)) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"tlnet detect: error: {out}: already holds 000000.txt "
+                                                       "and 000000.png; pass --force to replace them")
+        (out / "000000.txt").unlink()  # half of an earlier run's output is refused too
+        assert main(_detect_args(scene, checkpoints["stereo"], out)) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "already holds 000000.png; pass --force to replace it" in err
+        assert not (out / "000000.txt").exists()
+        assert (out / "000000.png").read_bytes() == b"old picture"
+        assert sorted(p.name for p in out.iterdir()) == ["000000.png", "other.txt"]
+        (tmp_path / "file").write_text("")
+        assert main(_detect_args(scene, checkpoints["stereo"], tmp_path / "file")) == 2
+        assert "file: --out is a file, not a folder" in capsys.readouterr().err
+    assert main(_detect_args(scene, checkpoints["stereo"], out, "--force")) == 0
+    _check_result(out / "000000.txt")
+    with Image.open(out / "000000.png") as picture:
+        assert picture.format == "PNG"
+    assert (out / "other.txt").read_bytes() == b"another frame\n"
+    assert sorted(p.name for p in out.iterdir()) == ["000000.png", "000000.txt", "other.txt"]  # no temporary file

@@ -253,11 +253,11 @@ def test_infer_set_changes_inference_keys_only(scene, tmp_path, capsys):
     cfg = make_config("tiny", mode="mono")
     train(cfg, scene, "train", tmp_path / "run", progress=False)
     ckpt = str(tmp_path / "run" / "final.pt")
-    model, c = load_model(ckpt, "cpu", ["model.score_threshold=2.0", "model.roi_sampling=1"])
-    assert c.model.score_threshold == 2.0 and model.cfg.roi_sampling == 1
-    # a threshold above every softmax score leaves every result file empty
+    model, c = load_model(ckpt, "cpu", ["model.score_threshold=0.9", "model.roi_sampling=1"])
+    assert c.model.score_threshold == 0.9 and model.cfg.roi_sampling == 1
+    # a threshold above every score of this barely trained model (0.5-0.7) leaves every result file empty
     base = ["infer", "--checkpoint", ckpt, "--data", str(scene), "--split", "train", "--no-progress"]
-    assert main(base + ["--out", str(tmp_path / "none"), "--set", "model.score_threshold=1.01"]) == 0
+    assert main(base + ["--out", str(tmp_path / "none"), "--set", "model.score_threshold=1"]) == 0
     assert all(f.read_text() == "" for f in (tmp_path / "none").glob("*.txt"))
     assert len(list((tmp_path / "none").glob("*.txt"))) == 2
     # keys that shape the network (or training) cannot change on a trained checkpoint
@@ -376,12 +376,13 @@ def test_depth_jitter_slides_ground_truths_along_the_left_ray(scene):
 
 
 def test_slid_copies_train_the_box_regression_whatever_their_iou(scene):
-    # no proposal can be a positive (IoU >= 1.01): without the slid copies the regression has
+    # no proposal can be a positive (IoU >= 1 without the ground truths among them): without the slid copies the regression has
     # nothing to learn from, with them it learns to bring every copy back to its car
     ds = KittiDataset(scene, "train", stereo=True)
     losses = {}
     for copies in (0, 4):
-        cfg = make_config("tiny", ["model.refine_pos_iou=1.01", f"model.refine_jitter_copies={copies}"])
+        cfg = make_config("tiny", ["model.refine_pos_iou=1", "model.add_gt_proposals=false",
+                                   f"model.refine_jitter_copies={copies}"])
         torch.manual_seed(0)
         model = TLNet(cfg.model)
         model.train()

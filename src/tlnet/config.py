@@ -14,12 +14,18 @@ A configuration is a :class:`Config` of nested frozen-free dataclasses
 
 Overrides are ``section.key=value`` strings (``--set train.lr=3e-4``); unknown keys raise
 :class:`TLNetError` listing the valid ones, and values are parsed to the field's type.
+Every value is then checked by :func:`validate` (type, range or choices: :data:`RULES`), as
+is a checkpoint's config when :func:`config_from_dict` rebuilds it (which also refuses keys
+this version does not know).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
+import re
 from dataclasses import dataclass, field
 
 from .errors import TLNetError
@@ -280,45 +286,174 @@ def apply_override(cfg: Config, item: str) -> None:
     setattr(obj, name, _parse(value.strip(), getattr(obj, name), key))
 
 
+# ----------------------------------------------------------------------------- validation
+# Every field of ModelConfig and TrainConfig has one rule, (check, description): check(value)
+# is True for a valid value, and a failure reads "KEY must be DESCRIPTION, got VALUE". The
+# checks test the type as well as the range: _parse types command-line overrides, but a
+# checkpoint's saved dict (config_from_dict) or code can hold anything.
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:  # finite: nan passes no comparison and inf no sensible range
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _integer(lo: int, note: str = ""):
+    return (lambda v: _is_int(v) and v >= lo), f"an integer >= {lo}{note}"
+
+
+def _positive():
+    return (lambda v: _is_number(v) and v > 0), "a number > 0"
+
+
+def _non_negative(note: str = ""):
+    return (lambda v: _is_number(v) and v >= 0), f"a number >= 0{note}"
+
+
+def _between(lo, hi, *, below_hi: bool = False, note: str = ""):
+    """A number in [lo, hi], or in [lo, hi) with ``below_hi``."""
+    if below_hi:
+        return (lambda v: _is_number(v) and lo <= v < hi), f"in [{lo}, {hi}){note}"
+    return (lambda v: _is_number(v) and lo <= v <= hi), f"in [{lo}, {hi}]{note}"
+
+
+def _one_of(*options):
+    return (lambda v: isinstance(v, str) and v in options), f"one of {', '.join(options)}"
+
+
+def _entries(n: int, entry_ok, description: str, pair_ok=None):
+    """A tuple (or a list) of ``n`` entries passing ``entry_ok`` (and, for pairs, ``pair_ok``)."""
+    def ok(v):
+        return (isinstance(v, (tuple, list)) and len(v) == n and all(entry_ok(x) for x in v)
+                and (pair_ok is None or pair_ok(*v)))
+    return ok, description
+
+
+_FLAG = ((lambda v: isinstance(v, bool)), "true or false")
+_FRACTION = _between(0, 1)
+_IOU = _between(0, 1)
+# The classes the KITTI evaluation scores (tlnet.evaluation.kitti.CLASSES, kept equal by
+# tests/test_config.py; not imported, so that this module loads without the evaluator).
+# Another KITTI type (Van, Truck, ...) would train but could never be evaluated.
+EVALUATED_CLASSES = ("Car", "Pedestrian", "Cyclist")
+
+MODEL_RULES = {
+    "mode": _one_of("mono", "stereo"),
+    "widths": _entries(5, lambda x: _is_int(x) and x >= 1, "5 integers >= 1 (conv1..conv5 channels)"),
+    "convs_per_block": _entries(5, lambda x: _is_int(x) and x >= 1, "5 integers >= 1 (conv1..conv5)"),
+    "batchnorm": _FLAG,
+    "pyramid_channels": _integer(1),
+    "rpn_channels": _integer(1),
+    # the backbone downsamples by 32 (pool5): the objectness grid needs whole cells
+    "image_height": ((lambda v: _is_int(v) and v >= 32 and v % 32 == 0), "a multiple of 32 (>= 32)"),
+    "image_width": ((lambda v: _is_int(v) and v >= 32 and v % 32 == 0), "a multiple of 32 (>= 32)"),
+    "pixel_mean": _entries(3, lambda x: _is_number(x) and 0 <= x <= 255, "3 numbers in [0, 255] (RGB)"),
+    "objectness_rule": _one_of("paper", "official"),
+    "objectness_radius": _positive(),
+    # a half-extent as a fraction of the 2D box: 0.5 is the whole box, 0 the centre cell only
+    "objectness_box_fraction": _between(0, 0.5),
+    "objectness_threshold": _FRACTION,
+    "objectness_fallback": _FRACTION,
+    # one class: the refinement head's labels and the inference output know only classes[0]
+    "classes": _entries(1, lambda x: x in EVALUATED_CLASSES,
+                        f"one class of {', '.join(EVALUATED_CLASSES)} (the classes the KITTI evaluation scores)"),
+    "anchor_stride": _positive(),
+    "anchor_depth": _entries(2, _is_number, "(near, far) metres with 0 <= near < far",
+                             pair_ok=lambda near, far: 0 <= near < far),
+    # x is lateral: left of the camera is negative
+    "anchor_lateral": _entries(2, _is_number, "(left, right) metres with left < right",
+                               pair_ok=lambda left, right: left < right),
+    # 0 or less would keep anchors on or behind the camera, whose projections are meaningless
+    "anchor_min_depth": _positive(),
+    "anchor_size": _entries(3, lambda x: _is_number(x) and x > 0, "3 numbers > 0 ((h, w, l) metres)"),
+    "max_anchors": _integer(1),
+    "rpn_roi_size": _integer(1),
+    "roi_sampling": _integer(1),
+    "rpn_fc": _integer(1),
+    "rpn_pos_iou": _IOU,
+    "rpn_neg_iou": _IOU,
+    "rpn_batch": _integer(1),
+    "rpn_pos_fraction": _FRACTION,
+    "rpn_nms_iou": _IOU,
+    "rpn_pre_nms": _integer(1),
+    "rpn_topk": _integer(1),
+    "refine_roi_size": _integer(1),
+    "refine_fc": _integer(1),
+    "refine_fc_layers": _integer(1),  # the heads sit on the trunk's last layer
+    "refine_pos_iou": _IOU,
+    "refine_neg_iou": _IOU,
+    "refine_batch": _integer(1),
+    "refine_pos_fraction": _FRACTION,
+    "add_gt_proposals": _FLAG,
+    "refine_jitter_copies": _integer(0, " (0: none)"),
+    "refine_depth_jitter": _non_negative(),
+    "orientation": _one_of("local", "global"),
+    "final_nms_iou": _IOU,
+    "final_topk": _integer(1),
+    "score_threshold": _between(0, 1),
+    "dropout": _between(0, 1, below_hi=True),  # 1 would zero every activation
+    "fusion_rpn": _one_of("reweight", "add", "concat"),
+    "fusion_refine": _one_of("reweight", "add", "concat"),
+    "coherence": _one_of("cosine", "official"),
+    "fused_maps": _one_of("raw", "official"),
+    "coherence_pool": _entries(2, lambda x: _is_int(x) and x >= 1, "2 integers >= 1 (RPN, refinement)"),
+}
+
+TRAIN_RULES = {
+    # a stage may be skipped (0), but a run trains at least one iteration (total checked below)
+    "stage_iters": _entries(4, lambda x: _is_int(x) and x >= 0,
+                            "4 integers >= 0 (objectness, rpn, refinement, sgd)"),
+    "lr": _positive(),
+    "sgd_lr": _positive(),
+    "sgd_momentum": _between(0, 1, below_hi=True),
+    "weight_decay": _non_negative(),
+    "grad_clip": _non_negative(" (0: no clipping)"),
+    # torch.manual_seed takes at most 64 bits; numpy's generators no negative seed
+    "seed": ((lambda v: _is_int(v) and 0 <= v < 2 ** 64), "an integer in [0, 2**64)"),
+    "checkpoint_every": _integer(1),  # training takes iterations modulo these two
+    "log_every": _integer(1),
+    "val_every": _integer(0, " (0: only at the end)"),
+    "val_frames": _integer(0, " (0: every frame of the split)"),  # tlnet.training.validate
+    "flip": _between(0, 1, note=" (a probability)"),
+    "skip_empty": _FLAG,
+    # the syntax only: whether the device exists is checked when the run starts
+    "device": ((lambda v: isinstance(v, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?", v) is not None),
+               "auto, cpu, cuda or cuda:N"),
+    "threads": _integer(0, " (0: torch's default)"),
+    "precision": _one_of(*PRECISIONS),
+    "channels_last": _FLAG,
+    "workers": _integer(0, " (0: frames load in the training step)"),
+}
+
+RULES = {**{f"model.{k}": r for k, r in MODEL_RULES.items()}, **{f"train.{k}": r for k, r in TRAIN_RULES.items()}}
+
+
 def validate(cfg: Config) -> None:
-    m = cfg.model
-    choices = {
-        "model.mode": (m.mode, ("mono", "stereo")),
-        "model.objectness_rule": (m.objectness_rule, ("paper", "official")),
-        "model.orientation": (m.orientation, ("local", "global")),
-        "model.fusion_rpn": (m.fusion_rpn, ("reweight", "add", "concat")),
-        "model.fusion_refine": (m.fusion_refine, ("reweight", "add", "concat")),
-        "model.coherence": (m.coherence, ("cosine", "official")),
-        "model.fused_maps": (m.fused_maps, ("raw", "official")),
-    }
-    for key, (val, allowed) in choices.items():
-        if val not in allowed:
-            raise TLNetError(f"{key} must be one of {', '.join(allowed)}, got '{val}'")
-    if len(m.coherence_pool) != 2 or min(m.coherence_pool) < 1:
-        raise TLNetError(f"model.coherence_pool needs 2 entries >= 1 (RPN, refinement), got {m.coherence_pool}")
-    if m.refine_jitter_copies < 0 or m.refine_depth_jitter < 0:
-        raise TLNetError("model.refine_jitter_copies and model.refine_depth_jitter must be >= 0, got "
-                         f"{m.refine_jitter_copies} and {m.refine_depth_jitter}")
-    for key in ("roi_sampling", "max_anchors", "rpn_pre_nms", "rpn_topk", "final_topk"):
-        if getattr(m, key) < 1:
-            raise TLNetError(f"model.{key} must be >= 1, got {getattr(m, key)}")
-    for key in ("rpn_nms_iou", "final_nms_iou", "objectness_threshold", "objectness_fallback"):
-        if not 0.0 <= getattr(m, key) <= 1.0:
-            raise TLNetError(f"model.{key} must lie in [0, 1], got {getattr(m, key)}")
-    if m.score_threshold < 0:
-        raise TLNetError(f"model.score_threshold must be >= 0, got {m.score_threshold}")
-    if not 0.0 <= cfg.train.flip <= 1.0:
-        raise TLNetError(f"train.flip is a probability in [0, 1], got {cfg.train.flip}")
-    if len(m.widths) != 5 or len(m.convs_per_block) != 5:
-        raise TLNetError("model.widths and model.convs_per_block need 5 entries (conv1..conv5)")
-    if m.image_height % 32 or m.image_width % 32:
-        raise TLNetError(f"model.image_height/width must be multiples of 32, got {m.image_height}x{m.image_width}")
-    if cfg.train.precision not in PRECISIONS:
-        raise TLNetError(f"train.precision must be one of {', '.join(PRECISIONS)}, got '{cfg.train.precision}'")
-    if cfg.train.workers < 0:
-        raise TLNetError(f"train.workers must be >= 0, got {cfg.train.workers}")
-    if len(cfg.train.stage_iters) != 4:
-        raise TLNetError("train.stage_iters needs 4 entries (objectness, rpn, refinement, sgd)")
+    """Raise :class:`TLNetError` naming the first invalid setting and its valid range."""
+    if not isinstance(cfg.preset, str):
+        raise TLNetError(f"preset must be a name, got {cfg.preset!r}")
+    for section in ("model", "train"):
+        obj = getattr(cfg, section)
+        for f in dataclasses.fields(obj):
+            key = f"{section}.{f.name}"
+            ok, description = RULES[key]  # a KeyError here: a new field without a rule
+            value = getattr(obj, f.name)
+            if not ok(value):
+                raise TLNetError(f"{key} must be {description}, got {value!r}")
+    # rules between fields (each is valid on its own by now)
+    m, t = cfg.model, cfg.train
+    for stage in ("rpn", "refine"):
+        pos, neg = getattr(m, f"{stage}_pos_iou"), getattr(m, f"{stage}_neg_iou")
+        if neg > pos:  # a box between the two would be a positive and a negative at once
+            raise TLNetError(f"model.{stage}_neg_iou must be <= model.{stage}_pos_iou, got {neg} > {pos}")
+    if m.anchor_min_depth >= m.anchor_depth[1]:
+        raise TLNetError(f"model.anchor_min_depth must be below the far end of model.anchor_depth (no anchor would "
+                         f"be left), got {m.anchor_min_depth} >= {m.anchor_depth[1]}")
+    if sum(t.stage_iters) < 1:
+        raise TLNetError(f"train.stage_iters must total at least 1 iteration, got {tuple(t.stage_iters)}")
 
 
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
@@ -348,22 +483,39 @@ def check_inference_overrides(overrides) -> None:
 def apply_inference_overrides(cfg: Config, overrides) -> None:
     """Apply inference-only overrides (:func:`check_inference_overrides`) to a checkpoint's config."""
     check_inference_overrides(overrides)
-    if not overrides:
-        return  # a checkpoint's own config is taken as it was saved
     for item in overrides:
         apply_override(cfg, item)
     validate(cfg)
 
 
 def config_from_dict(d: dict) -> Config:
-    """Rebuild a Config saved with :meth:`Config.to_dict` (e.g. from a checkpoint)."""
-    def build(cls, values, section):
+    """Rebuild a Config saved with :meth:`Config.to_dict` (e.g. from a checkpoint).
+
+    A key an old checkpoint lacks gets its :data:`LEGACY_VALUES` entry (else today's
+    default); a key this version does not know, or a value :func:`validate` refuses, raises
+    :class:`TLNetError` (the caller adds the file)."""
+    sections = {"model": ModelConfig, "train": TrainConfig}
+    if not isinstance(d, dict):
+        raise TLNetError(f"checkpoint config must be a mapping, got {type(d).__name__}")
+    unknown = [str(k) for k in d if k not in (*sections, "preset")]
+    for section, cls in sections.items():
+        values = d.get(section, {})
+        if not isinstance(values, dict):
+            raise TLNetError(f"checkpoint config section '{section}' must be a mapping, got {type(values).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown += [f"{section}.{k}" for k in values if k not in names]
+    if unknown:
+        # a setting this version would silently ignore could change what the weights mean
+        raise TLNetError(f"checkpoint config has unknown key(s) {', '.join(unknown)} (written by a newer tlnet?)")
+
+    def build(cls, section):
         kwargs = dict(LEGACY_VALUES.get(section, {}))
-        for f in dataclasses.fields(cls):
-            if f.name in values:
-                v = values[f.name]
-                kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+        for k, v in d.get(section, {}).items():
+            kwargs[k] = tuple(v) if isinstance(v, list) else v  # JSON and old pickles hold lists
         return cls(**kwargs)
-    return Config(model=build(ModelConfig, d.get("model", {}), "model"),
-                  train=build(TrainConfig, d.get("train", {}), "train"),
-                  preset=d.get("preset", "custom"))
+    cfg = Config(model=build(ModelConfig, "model"), train=build(TrainConfig, "train"), preset=d.get("preset", "custom"))
+    try:
+        validate(cfg)
+    except TLNetError as exc:
+        raise TLNetError(f"checkpoint config: {exc.problem}") from None
+    return cfg

@@ -17,6 +17,7 @@ import shutil
 import time
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .errors import TLNetError
 
 MODES = ("mono", "stereo")
@@ -126,7 +127,8 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
              "AP|R40 of the same runs:", "", paper_tables(results, "R40"), "",
              "## Recall-precision curves", ""]
     for mode in MODES:
-        for png in sorted((out / "curves" / mode).glob("*.png")):
+        # hidden names are temporary files of an interrupted earlier run (tlnet.atomic)
+        for png in sorted(p for p in (out / "curves" / mode).glob("*.png") if not p.name.startswith(".")):
             lines.append(f"![{mode} {png.stem}]({png.relative_to(out)})")
     lines += ["", "## Pictures", "",
               "Boxes on the left and right images and a bird's-eye view with the camera frustum "
@@ -137,5 +139,5 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
                   "channels with their coherence score s_i (the paper's channel figure):", "",
                   f"![coherence]({coherence.relative_to(out)})"]
     lines += ["", f"Wall time of this invocation: {time.time() - t0:.0f} s; steps: {timing or 'all reused'}", ""]
-    report.write_text("\n".join(lines))
+    atomic_write_text(report, "\n".join(lines))
     return {"results": results, "seconds": time.time() - t0, "report": report, "timing": timing}

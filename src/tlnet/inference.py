@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import apply_inference_overrides, check_inference_overrides, config_from_dict
+from .checkpoint import build_model, checkpoint_config, compatible_state, load_checkpoint_file, resolve_device
+from .config import apply_inference_overrides, check_inference_overrides
 from .data.dataset import KittiDataset
 from .data.kitti import Objects, write_labels
 from .errors import TLNetError
 from .geometry import alpha_from_ry, project_box3d_to_2d
-from .model.detector import TLNet, make_input
+from .model.detector import make_input
 
 
 def load_model(checkpoint, device: str = "auto", overrides=()):
@@ -29,25 +30,24 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
     NMS), see :data:`tlnet.config.INFERENCE_KEYS`, and ``train.precision`` /
     ``train.channels_last``. The model runs in the checkpoint's ``train.precision`` (fp32
     for checkpoints written before the setting existed) unless overridden.
-    """
-    from .training import load_checkpoint_file, resolve_device
 
+    The file is read with ``weights_only=True`` (:mod:`tlnet.checkpoint`): a pickled
+    object in a downloaded checkpoint is refused, never run. A bad device, an unreadable
+    file or weights that do not fit the config raise a one-line :class:`TLNetError`.
+    """
     check_inference_overrides(overrides)  # before the (slow) load
+    target = resolve_device(device, "device")
     state = load_checkpoint_file(checkpoint)
-    cfg = config_from_dict(state["config"])
+    cfg = checkpoint_config(state, checkpoint)
     apply_inference_overrides(cfg, overrides)
-    model = TLNet(cfg.model)
-    model.load_state_dict(_compatible_state(model, state["model"]))
-    model.to(resolve_device(device)).eval()
+    model = build_model(state, checkpoint, cfg)
+    model.to(target).eval()
     model.set_precision(cfg.train.precision, cfg.train.channels_last)
     return model, cfg
 
 
-def _compatible_state(model, state: dict) -> dict:
-    """Drop BatchNorm running statistics saved by versions that tracked them (now unused)."""
-    own = model.state_dict()
-    stale = ("running_mean", "running_var", "num_batches_tracked")
-    return {k: v for k, v in state.items() if k in own or not k.endswith(stale)}
+# kept for callers of the old name: BatchNorm running statistics of old checkpoints are dropped
+_compatible_state = compatible_state
 
 
 def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls: str) -> Objects:

@@ -3,10 +3,15 @@
 A run folder holds::
 
     RUN/config.json       the resolved configuration (also inside every checkpoint)
-    RUN/last.pt           latest checkpoint (atomic: written to a temporary file, renamed)
+    RUN/last.pt           latest checkpoint (tlnet.checkpoint; every iteration a multiple of
+                          train.checkpoint_every, and the last one of a call)
     RUN/final.pt          checkpoint after the last iteration
     RUN/metrics.csv       losses per logged iteration
     RUN/val.csv           validation AP (when a validation split is given)
+
+Every file is written atomically (tlnet.atomic), the CSV logs by rewriting them whole.
+``--resume`` first drops the log rows of iterations after last.pt's (an interrupted run
+logged them, and the resumed run logs them again), so a log never repeats an iteration.
 
 Determinism: frame order comes from (seed, epoch), mini-batch sampling from
 (seed, iteration), and the torch RNG state (dropout) is saved in each checkpoint, so
@@ -16,16 +21,21 @@ Determinism: frame order comes from (seed, epoch), mini-batch sampling from
 from __future__ import annotations
 
 import csv
-import os
+import io
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .config import Config, apply_override, config_from_dict, validate
+from .atomic import atomic_write_text
+from .checkpoint import (
+    check_resumable, checkpoint_config, load_checkpoint_file, load_weights, resolve_device, save_checkpoint,
+)
+from .config import Config, apply_override, validate
 from .data.dataset import KittiDataset
 from .errors import TLNetError
+from .inference import predict_dataset
 from .model import precision as amp
 from .model.detector import TLNet, make_input
 
@@ -51,52 +61,12 @@ def class_mean_size(ds: KittiDataset, cls: str) -> tuple:
     return tuple(float(v) for v in sizes.mean(axis=0))
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 def make_optimizer(model, cfg: Config, stage: int):
     t = cfg.train
     if stage >= 4:
         return torch.optim.SGD(model.parameters(), lr=t.sgd_lr, momentum=t.sgd_momentum, weight_decay=t.weight_decay,
                                foreach=True)
     return torch.optim.Adam(model.parameters(), lr=t.lr, weight_decay=t.weight_decay, foreach=True)
-
-
-def save_checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, extra=None, scaler=None) -> None:
-    """Write a checkpoint atomically (temporary file + rename). Weights are float32 whatever
-    ``train.precision`` (autocast never changes the stored parameters)."""
-    state = {
-        "format": "tlnet-checkpoint-1",
-        "mode": cfg.model.mode,
-        "config": cfg.to_dict(),
-        "iteration": iteration,
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "optimizer_kind": type(optimizer).__name__,
-        "torch_rng": torch.get_rng_state(),
-        "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "extra": extra or {},
-        "grad_scaler": scaler.state_dict() if scaler is not None else None,
-    }
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint_file(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise TLNetError("checkpoint not found", path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise TLNetError(f"not a readable checkpoint ({type(exc).__name__})", path) from None
-    if not isinstance(state, dict) or state.get("format") != "tlnet-checkpoint-1":
-        raise TLNetError("not a tlnet checkpoint", path)
-    return state
 
 
 class FrameCache:
@@ -174,16 +144,48 @@ def frame_stream(cache: FrameCache, jobs: list, workers: int):
 
 
 def _log_row(path: Path, row: dict) -> None:
-    new = not path.exists()
+    """Append ``row`` to a CSV log by rewriting the file atomically (the logs are small):
+    a crash mid-write leaves the previous rows, never a torn last line."""
+    text = path.read_text() if path.exists() else ""
     fields = list(row)
-    if not new:  # a run resumed by an older version keeps its file's columns
-        with open(path, newline="") as fh:
-            fields = next(csv.reader(fh), None) or fields
-    with open(path, "a", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
-        if new:
-            w.writeheader()
-        w.writerow(row)
+    if text:  # a run resumed by an older version keeps its file's columns
+        fields = next(csv.reader(io.StringIO(text)), None) or fields
+        if not text.endswith("\n"):
+            text += "\r\n"
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+    if not text:
+        w.writeheader()
+    w.writerow(row)
+    atomic_write_text(path, text + buf.getvalue())
+
+
+def _drop_rows_after(path: Path, iteration: int) -> None:
+    """Remove the rows of a CSV log whose ``iteration`` is beyond ``iteration``.
+
+    A run that stopped between checkpoints had logged rows for iterations the checkpoint
+    does not hold; the resumed run logs them again, so without this they would appear
+    twice. Rows that do not parse (a line torn by an older, non-atomic writer) go too.
+    """
+    if not path.exists():
+        return
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    if not rows or "iteration" not in rows[0]:
+        return
+    col = rows[0].index("iteration")
+
+    def keep(r):
+        try:
+            return len(r) == len(rows[0]) and int(r[col]) <= iteration
+        except ValueError:
+            return False
+
+    kept = [rows[0]] + [r for r in rows[1:] if keep(r)]
+    if len(kept) == len(rows):
+        return
+    buf = io.StringIO()
+    csv.writer(buf).writerows(kept)
+    atomic_write_text(path, buf.getvalue())
 
 
 def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val_split: str | None = None,
@@ -198,6 +200,8 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     from tqdm import tqdm
 
     out = Path(out_dir)
+    if not resume:
+        resolve_device(cfg.train.device, "train.device")  # a bad device fails before the run folder is made
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
     if last.exists() and not resume:
@@ -208,7 +212,8 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     state = None
     if resume:
         state = load_checkpoint_file(last)
-        saved = config_from_dict(state["config"])
+        check_resumable(state, last)
+        saved = checkpoint_config(state, last)
         if saved.model.mode != cfg.model.mode:
             raise TLNetError(f"checkpoint is {saved.model.mode}, not {cfg.model.mode}", last)
         for item in resume_overrides:
@@ -218,20 +223,20 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
             apply_override(saved, item)
         validate(saved)
         cfg = saved
-        if resume_overrides:
-            (out / "config.json").write_text(cfg.to_json())
     # from here on cfg is the run's configuration (the checkpoint's one on resume)
+    device = resolve_device(cfg.train.device, "train.device")
+    if resume and resume_overrides:
+        atomic_write_text(out / "config.json", cfg.to_json())
     torch.manual_seed(cfg.train.seed)
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
-    device = resolve_device(cfg.train.device)
     stereo = cfg.model.mode == "stereo"
     ds = KittiDataset(data_root, split, stereo=stereo)
     if not resume:
         if len(cfg.model.classes) != 1:
             raise TLNetError("only one class per model is supported (model.classes)")
         cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])
-        (out / "config.json").write_text(cfg.to_json())
+        atomic_write_text(out / "config.json", cfg.to_json())
     model = TLNet(cfg.model).to(device)
     model.set_precision(cfg.train.precision, cfg.train.channels_last)
     scaler = amp.grad_scaler(model.precision, device)
@@ -239,16 +244,23 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     start = 0
     optimizer = make_optimizer(model, cfg, 1)
     if state is not None:
-        model.load_state_dict(state["model"])
+        load_weights(model, state, last, cfg)
         start = int(state["iteration"])
         optimizer = make_optimizer(model, cfg, stage_of(start, cfg.train.stage_iters) if start < total else 4)
         if type(optimizer).__name__ == state["optimizer_kind"]:
-            optimizer.load_state_dict(state["optimizer"])
+            try:
+                optimizer.load_state_dict(state["optimizer"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise TLNetError(f"the optimizer state does not fit this model ({type(exc).__name__}: "
+                                 f"{str(exc).splitlines()[0] if str(exc) else ''})", last) from None
         if scaler is not None and state.get("grad_scaler"):
             scaler.load_state_dict(state["grad_scaler"])
         torch.set_rng_state(state["torch_rng"])
-        if state["cuda_rng"] and torch.cuda.is_available():
+        if state.get("cuda_rng") and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
+        # rows an interrupted run logged after this checkpoint are logged again below
+        for log in ("metrics.csv", "val.csv"):
+            _drop_rows_after(out / log, start)
     names = set(cfg.model.classes)
     eligible = [i for i, fid in enumerate(ds.ids)
                 if not cfg.train.skip_empty or any(t in names for t in ds.labels(fid).types)]
@@ -258,7 +270,7 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     stop = total if max_iterations is None else min(total, start + max_iterations)
     model.train()
     smoothed = {}
-    skipped = int(state["extra"].get("skipped_steps", 0)) if state is not None else 0  # fp16 steps skipped
+    skipped = int((state.get("extra") or {}).get("skipped_steps", 0)) if state is not None else 0  # fp16 steps skipped
     streak = 0  # consecutive skipped steps
     t0 = time.time()
     bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
@@ -340,7 +352,6 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
 def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: int) -> dict:
     """AP on the first ``train.val_frames`` frames of a split, logged to val.csv."""
     from .evaluation import evaluate
-    from .inference import predict_dataset
 
     ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo")
     ids = ds.ids[: cfg.train.val_frames] if cfg.train.val_frames else ds.ids
@@ -358,4 +369,6 @@ def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: i
     return row
 
 
-__all__ = ["train", "stage_of", "save_checkpoint", "load_checkpoint_file", "class_mean_size"]
+# save_checkpoint, load_checkpoint_file and resolve_device live in tlnet.checkpoint; the names stay
+# importable from here for existing callers
+__all__ = ["train", "stage_of", "save_checkpoint", "load_checkpoint_file", "resolve_device", "class_mean_size"]

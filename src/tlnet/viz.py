@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_path
 from .geometry import bev_corners, box3d_corners, project_points
 from .geometry.camera import BOX_EDGES, NEAR_Z
 
@@ -98,9 +99,11 @@ def save_detection_figure(path, left, P2, right=None, P3=None, gt=None, pred=Non
     draw_bev(fig.add_subplot(grid[:, 1]), P2, left.shape[1], gt, pred)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:  # creates the folder
+            fig.savefig(tmp, format="png", dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -145,7 +148,9 @@ def save_coherence_figure(path, model, inp, channels: int = 6) -> dict:
     fig.suptitle(f"frame {inp.frame_id}: RoI of box at z={box[0, 2]:.1f} m", fontsize=9)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:  # creates the folder
+            fig.savefig(tmp, format="png", dpi=120)
+    finally:
+        plt.close(fig)
     return {"scores": s, "box": box[0], "channels": pick}

@@ -10,13 +10,15 @@ DEMO_CHECKPOINTS = ("runs/demo/stereo/final.pt", "runs/demo/mono/final.pt")
 def register(sub) -> None:
     p = sub.add_parser("detect", help="detect 3D objects on one stereo pair (or one image with a mono checkpoint)",
                        description="Writes OUT/<name>.txt (KITTI result format) and OUT/<name>.png (boxes on the "
-                                   "images and a bird's-eye view).")
+                                   "images and a bird's-eye view), <name> being the left image's file name without "
+                                   "its suffix; refuses to replace them without --force.")
     p.add_argument("--left", required=True, help="left (camera 2) image")
     p.add_argument("--right", help="right (camera 3) image; required by stereo checkpoints")
     p.add_argument("--calib", required=True, help="KITTI calibration file (P2, and P3 for stereo)")
     p.add_argument("--plane", help="ground-plane file; default: flat road 1.65 m below the camera")
     p.add_argument("--checkpoint", help=f"model (default: the demo's, {DEMO_CHECKPOINTS[0]})")
     p.add_argument("--out", default="runs/detect", help="output folder (default: runs/detect)")
+    p.add_argument("--force", action="store_true", help="replace OUT/<name>.txt and OUT/<name>.png if they exist")
     p.add_argument("--min-score", type=float, default=0.3,
                    help="draw detections scoring at least this (all are written to the .txt; default 0.3)")
     p.add_argument("--device", default="auto")
@@ -26,7 +28,25 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _check_out(out: Path, name: str, force: bool) -> None:
+    """Fail before any slow work when the results of ``name`` are already in ``out``."""
+    from ..errors import TLNetError
+
+    if out.exists() and not out.is_dir():
+        raise TLNetError("--out is a file, not a folder", out)
+    if force:
+        return
+    taken = [f"{name}{ext}" for ext in (".txt", ".png") if (out / f"{name}{ext}").exists()]
+    if taken:
+        raise TLNetError(f"already holds {' and '.join(taken)}; pass --force to replace "
+                         f"{'them' if len(taken) > 1 else 'it'} or choose another --out", out)
+
+
 def run(args) -> int:
+    out = Path(args.out)
+    name = Path(args.left).stem
+    # before importing torch and loading the model: a refusal costs nothing and writes nothing
+    _check_out(out, name, args.force)
 
     from ..data.dataset import Frame
     from ..data.kitti import Objects, load_image, read_calib, read_plane, write_labels
@@ -54,11 +74,8 @@ def run(args) -> int:
             raise TLNetError(f"right image is {right.shape[1]}x{right.shape[0]} but left is "
                              f"{left.shape[1]}x{left.shape[0]}", args.right)
     plane = read_plane(args.plane) if args.plane else DEFAULT_PLANE.copy()
-    frame = Frame(Path(args.left).stem, left, right, calib.P2, P3, Objects(), plane)
+    frame = Frame(name, left, right, calib.P2, P3, Objects(), plane)
     objects = predict_frame(model, frame)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    name = Path(args.left).stem
     write_labels(out / f"{name}.txt", objects)
     shown = objects.score >= args.min_score
     save_detection_figure(out / f"{name}.png", left, calib.P2, right, P3, pred=objects.boxes[shown],

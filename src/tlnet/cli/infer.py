@@ -11,7 +11,7 @@ def register(sub) -> None:
     p.add_argument("--data", required=True, help="dataset root (KITTI layout)")
     p.add_argument("--split", default="val")
     p.add_argument("--out", required=True, help="result folder")
-    p.add_argument("--device", default="auto")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:N or mps")
     p.add_argument("--force", action="store_true", help="replace result files already in OUT")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="model.KEY=VALUE",
                    help="change an inference-only setting of the checkpoint (thresholds, caps, NMS, "
@@ -21,8 +21,10 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from ..checkpoint import resolve_device
     from ..inference import run_inference
 
+    resolve_device(args.device, "--device")  # a bad or absent device fails before the checkpoint is read
     res = run_inference(args.checkpoint, args.data, args.split, args.out, args.device, not args.no_progress,
                         overwrite=args.force, overrides=args.overrides)
     print(f"{res['mode']} checkpoint: {res['detections']} detections in {res['frames']} frames, "

@@ -24,6 +24,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from ..checkpoint import resolve_device
     from ..config import make_config
     from ..training import train
 
@@ -31,6 +32,7 @@ def run(args) -> int:
     # the checkpoint's); --set may change train.* settings only
     cfg = make_config(args.preset, [] if args.resume else args.overrides, mode=args.mode)
     if not args.resume:
+        resolve_device(cfg.train.device, "train.device")  # before printing the config and loading data
         print("resolved config:\n" + cfg.to_json())
     res = train(cfg, args.data, args.split, args.out, resume=args.resume, val_split=args.val_split,
                 progress=not args.no_progress, max_iterations=args.max_iterations,

@@ -7,14 +7,21 @@ import os
 import time
 from pathlib import Path
 
-from ..data.kitti import Objects, atomic_write_text, read_labels, read_split
+from ..atomic import atomic_write_text
+from ..data.kitti import Objects, read_labels, read_split
 from ..errors import TLNetError
 from .kitti import evaluate_with_curves
 
 
+def _txt_ids(folder: Path) -> list[str]:
+    """Frame ids of the ``ID.txt`` files in ``folder``, without hidden files: a writer
+    killed mid-file (tlnet.atomic) leaves ``.ID.txt.tmpPID.txt``, which is no frame."""
+    return [n[:-4] for n in os.listdir(folder) if n.endswith(".txt") and not n.startswith(".")]
+
+
 def _frame_ids(label_dir: Path, split) -> tuple[list[str], str]:
     if split is None:
-        ids = sorted(p[:-4] for p in os.listdir(label_dir) if p.endswith(".txt"))
+        ids = sorted(_txt_ids(label_dir))
         if not ids:
             raise TLNetError("no label files (*.txt) found", label_dir)
         return ids, f"all {len(ids)} label files"
@@ -32,7 +39,7 @@ def _result_folder(result_dir: Path) -> Path:
     if not result_dir.is_dir():
         raise TLNetError("result folder not found", result_dir)
     data = result_dir / "data"
-    if data.is_dir() and not any(n.endswith(".txt") for n in os.listdir(result_dir)):
+    if data.is_dir() and not _txt_ids(result_dir):
         return data
     return result_dir
 
@@ -61,7 +68,7 @@ def load_folders(label_dir, result_dir, split=None):
     res_dir = _result_folder(Path(result_dir))
     ids, split_desc = _frame_ids(label_dir, split)
     # one listing instead of 3,769 stat calls
-    present = {n[:-4] for n in os.listdir(res_dir) if n.endswith(".txt")}
+    present = set(_txt_ids(res_dir))
     gt, dets, missing = [], [], []
     for fid in ids:
         path = label_dir / f"{fid}.txt"

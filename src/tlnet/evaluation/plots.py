@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import atomic_path, atomic_write_text
 from .kitti import DIFFICULTIES, N_SAMPLE_PTS
 from .table import _TITLES, _group_title, _sorted_keys
 
@@ -46,7 +47,7 @@ def write_curve_csvs(curves: dict, out_dir) -> list[Path]:
                     vals.append("" if np.isnan(v) else (f"{v:.0f}" if f in ("tp", "fp", "fn") else f"{v:.6f}"))
             rows.append(",".join(vals))
         path = out_dir / f"{cls.lower()}_{metric}_{key}.csv"
-        path.write_text("\n".join(rows) + "\n")
+        atomic_write_text(path, "\n".join(rows) + "\n")
         written.append(path)
     return written
 
@@ -83,7 +84,10 @@ def write_curve_plots(curves: dict, out_dir) -> list[Path]:
             ax.legend(loc="lower left")
         fig.tight_layout()
         path = out_dir / f"{cls.lower()}_{metric}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        try:
+            with atomic_path(path) as tmp:
+                fig.savefig(tmp, format="png", dpi=100)
+        finally:
+            plt.close(fig)
         written.append(path)
     return written

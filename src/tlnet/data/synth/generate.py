@@ -28,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ...atomic import atomic_path, atomic_write_text
 from ...errors import TLNetError
 from ...evaluation.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, in_difficulty
 from ...geometry import alpha_from_ry, project_box3d_to_2d
-from ..kitti import Objects, atomic_write_text, format_calib, format_plane, write_labels
+from ..kitti import Objects, format_calib, format_plane, write_labels
 from .camera import KITTI_BASELINE, KITTI_HEIGHT, make_calib
 from .render import View, render_view
 from .scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, Scene, estimate_plane, sample_scene
@@ -165,10 +166,9 @@ def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375
 def _save_png(path: Path, image: np.ndarray, compress_level: int) -> None:
     from PIL import Image
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    Image.fromarray(image).save(tmp, format="PNG", compress_level=compress_level)
-    os.replace(tmp, path)
+    # a worker killed mid-write leaves the earlier file (or none), never a truncated PNG
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG", compress_level=compress_level)
 
 
 def write_frame(root, frame_id: str, frame: SynthFrame, compress_level: int = PNG_COMPRESS_LEVEL) -> None:
@@ -246,10 +246,12 @@ def _prepare_out(out: Path, force: bool) -> None:
         # remove only what this generator writes, never the whole folder
         for sub in SUBFOLDERS:
             shutil.rmtree(out / "training" / sub, ignore_errors=True)
-        for name in ("train", "val", "trainval"):
-            (out / "ImageSets" / f"{name}.txt").unlink(missing_ok=True)
-        for name in ("stats.json", "contact_sheet.png"):
-            (out / name).unlink(missing_ok=True)
+        # with the temporary files (tlnet.atomic) a killed earlier run may have left
+        ours = [out / "ImageSets" / f"{n}.txt" for n in ("train", "val", "trainval")]
+        for path in ours + [out / "stats.json", out / "contact_sheet.png"]:
+            path.unlink(missing_ok=True)
+            for stale in path.parent.glob(f".{path.name}.tmp*"):
+                stale.unlink(missing_ok=True)
     for sub in SUBFOLDERS:
         (out / "training" / sub).mkdir(parents=True, exist_ok=True)
     (out / "ImageSets").mkdir(parents=True, exist_ok=True)
@@ -412,9 +414,8 @@ def make_contact_sheet(root, frame_ids, path, scale: float = 0.5) -> None:
     for r, (left, right) in enumerate(rows):
         sheet.paste(left, (0, r * (h + 4)))
         sheet.paste(right, (w + 4, r * (h + 4)))
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp{os.getpid()}")
-    sheet.save(tmp, format="PNG", compress_level=6)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        sheet.save(tmp, format="PNG", compress_level=6)
 
 
 def format_stats(stats: dict) -> str:
