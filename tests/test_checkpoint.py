@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 from tlnet.checkpoint import (
     FORMAT, build_model, load_checkpoint_file, resolve_device, save_checkpoint,
@@ -17,53 +16,22 @@ from tlnet.checkpoint import (
 from tlnet.cli import main as cli_main
 from tlnet.config import config_from_dict, make_config
 from tlnet.data.dataset import KittiDataset
-from tlnet.data.kitti import Objects, format_calib, format_plane, write_labels
 from tlnet.errors import TLNetError
-from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 from tlnet.inference import load_model, predict_frame
 from tlnet.model.detector import TLNet
 from tlnet.training import train
 
-from conftest import P2_KITTI, P3_KITTI
+from conftest import write_two_car_scene
 
 W, H = 1242, 375
-CARS = np.array([[-2.0, 1.65, 15.0, 1.5, 1.6, 3.9, 0.3], [4.0, 1.65, 25.0, 1.5, 1.7, 4.1, -1.2]])
 HAS_CUDA = torch.cuda.is_available()
 
-# ------------------------------------------------------------------ fixtures (as in test_model.py)
-
-
-def paint(P, rng):
-    img = rng.integers(60, 120, size=(H, W, 3), dtype=np.uint8)
-    b2d, _ = project_box3d_to_2d(CARS, P, (W, H))
-    for k, (x1, y1, x2, y2) in enumerate(b2d.astype(int)):
-        patch = rng.integers(0, 255, size=(y2 - y1, x2 - x1, 3), dtype=np.uint8)
-        patch[..., k] = 250
-        img[y1:y2, x1:x2] = patch
-    return img
+# ------------------------------------------------------------------ fixtures (the two-car scene of conftest.py)
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    t = root / "training"
-    for d in ("image_2", "image_3", "calib", "label_2", "planes"):
-        (t / d).mkdir(parents=True)
-    rng = np.random.default_rng(0)
-    ids = ["000000", "000001"]
-    for fid in ids:
-        Image.fromarray(paint(P2_KITTI, rng)).save(t / "image_2" / f"{fid}.png")
-        Image.fromarray(paint(P3_KITTI, rng)).save(t / "image_3" / f"{fid}.png")
-        (t / "calib" / f"{fid}.txt").write_text(format_calib({"P0": P2_KITTI, "P1": P2_KITTI, "P2": P2_KITTI,
-                                                             "P3": P3_KITTI}))
-        (t / "planes" / f"{fid}.txt").write_text(format_plane([0, -1, 0, 1.65]))
-        b2d, trunc = project_box3d_to_2d(CARS, P2_KITTI, (W, H))
-        write_labels(t / "label_2" / f"{fid}.txt", Objects(
-            types=["Car", "Car"], truncated=trunc, occluded=np.zeros(2, np.int64),
-            alpha=alpha_from_ry(CARS[:, 6], CARS[:, 0], CARS[:, 2]), box2d=b2d, boxes=CARS))
-    (root / "ImageSets").mkdir()
-    (root / "ImageSets" / "train.txt").write_text("".join(i + "\n" for i in ids))
-    return root
+    return write_two_car_scene(tmp_path_factory.mktemp("scene"))
 
 
 @pytest.fixture(scope="module")

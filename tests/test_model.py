@@ -5,12 +5,11 @@ import math
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
-from tlnet.data.kitti import Objects, format_calib, format_plane, read_labels, write_labels
-from tlnet.geometry import alpha_from_ry, project_box3d_to_2d, project_points
+from tlnet.data.kitti import read_labels
+from tlnet.geometry import alpha_from_ry, project_points
 from tlnet.model.anchors import (
     anchor_grid, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
     objectness_targets, to_axis_aligned,
@@ -18,43 +17,14 @@ from tlnet.model.anchors import (
 from tlnet.model.detector import TLNet, make_input
 from tlnet.training import load_checkpoint_file, stage_of, train
 
-from conftest import P2_KITTI, P3_KITTI
+from conftest import CARS, P2_KITTI, write_two_car_scene
 
 W, H = 1242, 375
-CARS = np.array([[-2.0, 1.65, 15.0, 1.5, 1.6, 3.9, 0.3], [4.0, 1.65, 25.0, 1.5, 1.7, 4.1, -1.2]])
-
-
-def paint(P, rng):
-    """An image with textured rectangles where the cars project (enough to learn one frame)."""
-    img = rng.integers(60, 120, size=(H, W, 3), dtype=np.uint8)
-    b2d, _ = project_box3d_to_2d(CARS, P, (W, H))
-    for k, (x1, y1, x2, y2) in enumerate(b2d.astype(int)):
-        patch = rng.integers(0, 255, size=(y2 - y1, x2 - x1, 3), dtype=np.uint8)
-        patch[..., k] = 250
-        img[y1:y2, x1:x2] = patch
-    return img
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    t = root / "training"
-    for d in ("image_2", "image_3", "calib", "label_2", "planes"):
-        (t / d).mkdir(parents=True)
-    rng = np.random.default_rng(0)
-    ids = ["000000", "000001"]
-    for fid in ids:
-        Image.fromarray(paint(P2_KITTI, rng)).save(t / "image_2" / f"{fid}.png")
-        Image.fromarray(paint(P3_KITTI, rng)).save(t / "image_3" / f"{fid}.png")
-        (t / "calib" / f"{fid}.txt").write_text(format_calib({"P0": P2_KITTI, "P1": P2_KITTI, "P2": P2_KITTI, "P3": P3_KITTI}))
-        (t / "planes" / f"{fid}.txt").write_text(format_plane([0, -1, 0, 1.65]))
-        b2d, trunc = project_box3d_to_2d(CARS, P2_KITTI, (W, H))
-        write_labels(t / "label_2" / f"{fid}.txt", Objects(
-            types=["Car", "Car"], truncated=trunc, occluded=np.zeros(2, np.int64),
-            alpha=alpha_from_ry(CARS[:, 6], CARS[:, 0], CARS[:, 2]), box2d=b2d, boxes=CARS))
-    (root / "ImageSets").mkdir()
-    (root / "ImageSets" / "train.txt").write_text("".join(i + "\n" for i in ids))
-    return root
+    return write_two_car_scene(tmp_path_factory.mktemp("scene"))
 
 
 # ------------------------------------------------------------------ anchors and targets
