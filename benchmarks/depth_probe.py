@@ -35,6 +35,7 @@ import argparse
 import numpy as np
 import torch
 
+from tlnet.atomic import atomic_path
 from tlnet.data.dataset import KittiDataset
 from tlnet.geometry import slide_along_ray
 from tlnet.evaluation.kitti import in_difficulty
@@ -125,7 +126,8 @@ def main() -> None:
             ax.set_title(name, fontsize=9)
         fig.suptitle(f"{cfg.model.mode}: {args.checkpoint}", fontsize=8)
         fig.tight_layout()
-        fig.savefig(args.plot, dpi=110)
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, format="png", dpi=110)
         print(f"wrote {args.plot}")
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tlnet.atomic import atomic_write_text
 from tlnet.data.kitti import format_label_line
 from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 
@@ -122,11 +123,11 @@ def make_dataset(root: Path, n_frames: int, seed: int = 0) -> dict:
     for fid in ids:
         gt_lines, cars = make_frame(rng)
         det_lines = make_predictions(rng, cars)
-        (root / "label_2" / f"{fid}.txt").write_text("".join(s + "\n" for s in gt_lines))
-        (root / "results" / f"{fid}.txt").write_text("".join(s + "\n" for s in det_lines))
+        atomic_write_text(root / "label_2" / f"{fid}.txt", "".join(s + "\n" for s in gt_lines))
+        atomic_write_text(root / "results" / f"{fid}.txt", "".join(s + "\n" for s in det_lines))
         n_gt += sum(1 for s in gt_lines if s.startswith("Car"))
         n_det += len(det_lines)
-    (root / "val.txt").write_text("".join(f + "\n" for f in ids))
+    atomic_write_text(root / "val.txt", "".join(f + "\n" for f in ids))
     return {"frames": n_frames, "cars": n_gt, "detections": n_det}
 
 

@@ -26,6 +26,7 @@ from tlnet.data.dataset import KittiDataset
 from tlnet.demo import paper_tables
 from tlnet.evaluation import evaluate, in_difficulty
 from tlnet.inference import load_model, predict_dataset
+from tlnet.atomic import atomic_write_text
 from tlnet.training import train
 
 # memorising needs no regularisation; the flip would show every frame two ways
@@ -63,7 +64,7 @@ def main() -> None:
         gts.append(eval_ds.labels(fid))
         dets.append(objects)
     res = evaluate(gts, dets)
-    (out / "overfit_eval.json").write_text(json.dumps(res, indent=1, default=float))
+    atomic_write_text(out / "overfit_eval.json", json.dumps(res, indent=1, default=float))
     print((out / "val.csv").read_text() if (out / "val.csv").exists() else "")
     print(paper_tables({f"{args.mode} on its {len(chosen)} training frames": res}))
 

@@ -331,6 +331,12 @@ def test_a_resumed_run_logs_each_iteration_once(scene, tmp_path):
     assert _iterations(out / "val.csv") == [5, 6, 7, 8]
     assert load_checkpoint_file(out / "final.pt")["iteration"] == 8
     assert not list(out.glob(".*tmp*"))  # atomic writes leave no temporary files
+    # resuming a finished run validates it again: the row for iteration 8 is replaced, not repeated
+    go(resume=True)
+    assert _iterations(out / "val.csv") == [5, 6, 7, 8]
+    assert _iterations(out / "metrics.csv") == list(range(1, 9))
+    raw = (out / "val.csv").read_bytes()
+    assert raw.count(b"\r\n") == raw.count(b"\n")  # one line ending throughout
 
 
 def test_inference_and_checkpoints_do_not_import_training():

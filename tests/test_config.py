@@ -143,10 +143,10 @@ BAD_VALUES = [
     ("train.stage_iters=0,0,0,0", "train.stage_iters must total at least 1 iteration"),
     ("train.stage_iters=1,-1,1,1", "train.stage_iters must be 4 integers >= 0"),
     ("train.stage_iters=1,1,1", "train.stage_iters must be 4 integers >= 0"),
-    ("train.device=gpu", "train.device must be auto, cpu, cuda or cuda:N, got 'gpu'"),
-    ("train.device=cuda:", "train.device must be auto, cpu, cuda or cuda:N"),
-    ("train.device=cuda:x", "train.device must be auto, cpu, cuda or cuda:N"),
-    ("train.device=CPU", "train.device must be auto, cpu, cuda or cuda:N"),
+    ("train.device=gpu", "train.device must be auto, cpu, cuda, cuda:N or mps, got 'gpu'"),
+    ("train.device=cuda:", "train.device must be auto, cpu, cuda, cuda:N or mps"),
+    ("train.device=cuda:x", "train.device must be auto, cpu, cuda, cuda:N or mps"),
+    ("train.device=CPU", "train.device must be auto, cpu, cuda, cuda:N or mps"),
     ("train.threads=-1", "train.threads must be an integer >= 0"),
     ("train.workers=-1", "train.workers must be an integer >= 0"),
     ("train.precision=fp64", "train.precision must be one of fp32, bf16, fp16"),
@@ -298,7 +298,7 @@ def test_config_from_dict_refuses_unknown_keys_naming_them():
     ("model", "batchnorm", "yes", "model.batchnorm must be true or false"),
     ("model", "widths", [8, 8, "16", 16, 16], "model.widths must be 5 integers >= 1"),
     ("model", "classes", "Car", "model.classes must be one class of"),
-    ("train", "device", None, "train.device must be auto, cpu, cuda or cuda:N, got None"),
+    ("train", "device", None, "train.device must be auto, cpu, cuda, cuda:N or mps, got None"),
     ("model", "dropout", 2.0, "model.dropout must be in [0, 1), got 2.0"),
 ])
 def test_config_from_dict_refuses_wrong_values_naming_the_key(section, key, value, fragment):

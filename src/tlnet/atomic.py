@@ -34,10 +34,13 @@ def atomic_path(path):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}{path.suffix}")
+    # atomic, not durable against power loss: the folder is not fsynced after the rename, so a
+    # crash may bring back the previous file (never half of one); resume copes with that
     try:
         yield tmp
-        # the bytes reach the disk before the rename makes them the file
-        fd = os.open(tmp, os.O_RDONLY)
+        # the bytes reach the disk before the rename makes them the file (read-write: Windows
+        # cannot flush a file opened read-only)
+        fd = os.open(tmp, os.O_RDWR | getattr(os, "O_BINARY", 0))
         try:
             os.fsync(fd)
         finally:

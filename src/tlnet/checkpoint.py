@@ -302,6 +302,9 @@ def check_resumable(state: dict, path) -> None:
     if missing:
         raise TLNetError(f"cannot resume from this checkpoint: it has no {', '.join(missing)} (it still serves "
                          "tlnet infer and detect)", path)
+    rng = state.get("torch_rng")
+    if not isinstance(state.get("optimizer"), dict) or not (isinstance(rng, torch.Tensor) and rng.dtype == torch.uint8):
+        raise TLNetError("cannot resume from this checkpoint: its optimizer or random-number state is malformed", path)
 
 
 __all__ = ["FORMAT", "resolve_device", "save_checkpoint", "load_checkpoint_file", "checkpoint_config",

@@ -416,12 +416,12 @@ TRAIN_RULES = {
     "checkpoint_every": _integer(1),  # training takes iterations modulo these two
     "log_every": _integer(1),
     "val_every": _integer(0, " (0: only at the end)"),
-    "val_frames": _integer(0, " (0: every frame of the split)"),  # tlnet.training.validate
+    "val_frames": _integer(0, " (0: every frame of the split)"),  # tlnet.training._validate
     "flip": _between(0, 1, note=" (a probability)"),
     "skip_empty": _FLAG,
     # the syntax only: whether the device exists is checked when the run starts
-    "device": ((lambda v: isinstance(v, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?", v) is not None),
-               "auto, cpu, cuda or cuda:N"),
+    "device": ((lambda v: isinstance(v, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", v) is not None),
+               "auto, cpu, cuda, cuda:N or mps"),
     "threads": _integer(0, " (0: torch's default)"),
     "precision": _one_of(*PRECISIONS),
     "channels_last": _FLAG,

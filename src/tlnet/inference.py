@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .checkpoint import build_model, checkpoint_config, compatible_state, load_checkpoint_file, resolve_device
+from .checkpoint import build_model, checkpoint_config, load_checkpoint_file, resolve_device
 from .config import apply_inference_overrides, check_inference_overrides
 from .data.dataset import KittiDataset
 from .data.kitti import Objects, write_labels
@@ -47,7 +47,6 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
 
 
 # kept for callers of the old name: BatchNorm running statistics of old checkpoints are dropped
-_compatible_state = compatible_state
 
 
 def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls: str) -> Objects:

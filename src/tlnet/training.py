@@ -143,21 +143,30 @@ def frame_stream(cache: FrameCache, jobs: list, workers: int):
         yield it, (cache.items[index] if inp is None else cache.put(index, inp))
 
 
+def _read_csv_text(path: Path) -> str:
+    if not path.exists():
+        return ""
+    with open(path, newline="", encoding="utf-8") as fh:  # keep the file's own line endings
+        return fh.read()
+
+
 def _log_row(path: Path, row: dict) -> None:
-    """Append ``row`` to a CSV log by rewriting the file atomically (the logs are small):
-    a crash mid-write leaves the previous rows, never a torn last line."""
-    text = path.read_text() if path.exists() else ""
+    """Add ``row`` to a CSV log by rewriting the file atomically (the logs are small: a few
+    hundred rows): a crash mid-write leaves the previous rows, never a torn last line. A row
+    already logged for the same iteration is replaced (a finished run resumed validates again)."""
+    text = _read_csv_text(path)
     fields = list(row)
-    if text:  # a run resumed by an older version keeps its file's columns
-        fields = next(csv.reader(io.StringIO(text)), None) or fields
-        if not text.endswith("\n"):
-            text += "\r\n"
+    rows = list(csv.reader(io.StringIO(text))) if text else []
+    if rows:  # a run resumed by an older version keeps its file's columns
+        fields = rows[0] or fields
+        if "iteration" in fields:
+            col = fields.index("iteration")
+            rows = [rows[0]] + [r for r in rows[1:] if len(r) <= col or r[col] != str(row.get("iteration"))]
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
-    if not text:
-        w.writeheader()
-    w.writerow(row)
-    atomic_write_text(path, text + buf.getvalue())
+    w = csv.writer(buf)
+    w.writerows(rows if rows else [fields])
+    csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore").writerow(row)
+    atomic_write_text(path, buf.getvalue())
 
 
 def _drop_rows_after(path: Path, iteration: int) -> None:
@@ -169,7 +178,7 @@ def _drop_rows_after(path: Path, iteration: int) -> None:
     """
     if not path.exists():
         return
-    rows = list(csv.reader(io.StringIO(path.read_text())))
+    rows = list(csv.reader(io.StringIO(_read_csv_text(path))))
     if not rows or "iteration" not in rows[0]:
         return
     col = rows[0].index("iteration")
@@ -236,6 +245,7 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         if len(cfg.model.classes) != 1:
             raise TLNetError("only one class per model is supported (model.classes)")
         cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])
+        validate(cfg)  # the size comes from the labels: a degenerate set must not reach the checkpoints
         atomic_write_text(out / "config.json", cfg.to_json())
     model = TLNet(cfg.model).to(device)
     model.set_precision(cfg.train.precision, cfg.train.channels_last)
@@ -250,14 +260,18 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         if type(optimizer).__name__ == state["optimizer_kind"]:
             try:
                 optimizer.load_state_dict(state["optimizer"])
-            except (ValueError, KeyError, TypeError) as exc:
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
                 raise TLNetError(f"the optimizer state does not fit this model ({type(exc).__name__}: "
                                  f"{str(exc).splitlines()[0] if str(exc) else ''})", last) from None
-        if scaler is not None and state.get("grad_scaler"):
-            scaler.load_state_dict(state["grad_scaler"])
-        torch.set_rng_state(state["torch_rng"])
-        if state.get("cuda_rng") and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        try:
+            if scaler is not None and state.get("grad_scaler"):
+                scaler.load_state_dict(state["grad_scaler"])
+            torch.set_rng_state(state["torch_rng"])
+            if state.get("cuda_rng") and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["cuda_rng"])
+        except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
+            raise TLNetError(f"the checkpoint's random-number or gradient-scaler state is unusable "
+                             f"({type(exc).__name__})", last) from None
         # rows an interrupted run logged after this checkpoint are logged again below
         for log in ("metrics.csv", "val.csv"):
             _drop_rows_after(out / log, start)

@@ -42,6 +42,10 @@ def main(argv=None) -> int:
     except TLNetError as exc:
         print(f"tlnet {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a write that failed: permission, a full disk, a folder where a file belongs
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"tlnet {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"tlnet {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_write_text  # noqa: F401  (re-exported: label and calib writers)
+from ..atomic import atomic_write_text
 from ..errors import TLNetError
 from ..geometry.plane import normalize_plane
 
