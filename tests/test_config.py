@@ -332,3 +332,15 @@ def test_old_checkpoint_dict_rebuilds_with_the_legacy_values():
     # the oldest dicts: no preset, lists where tuples belong
     cfg = config_from_dict({"model": {"mode": "mono", "widths": [8, 8, 16, 16, 16]}, "train": {}})
     assert cfg.preset == "custom" and cfg.model.widths == (8, 8, 16, 16, 16) and isinstance(cfg, Config)
+
+
+def test_numpy_scalars_are_refused_because_checkpoints_could_not_hold_them():
+    import numpy as np
+
+    from tlnet.config import validate
+
+    for key, value in (("lr", np.float64(1e-3)), ("log_every", np.int64(20))):
+        cfg = make_config("cpu")
+        setattr(cfg.train, key, value)
+        with pytest.raises(TLNetError, match=f"train.{key}"):
+            validate(cfg)

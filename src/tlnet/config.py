@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import numbers
 import re
 from dataclasses import dataclass, field
 
@@ -293,12 +292,14 @@ def apply_override(cfg: Config, item: str) -> None:
 # checkpoint's saved dict (config_from_dict) or code can hold anything.
 
 
+# exact Python types: a numpy scalar would pass isinstance but is refused by the
+# weights_only checkpoint reader, so a config holding one could never be loaded back
 def _is_int(v) -> bool:
-    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+    return type(v) is int
 
 
 def _is_number(v) -> bool:  # finite: nan passes no comparison and inf no sensible range
-    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+    return type(v) in (int, float) and math.isfinite(v)
 
 
 def _integer(lo: int, note: str = ""):
