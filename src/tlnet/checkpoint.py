@@ -11,6 +11,8 @@ A checkpoint (format ``tlnet-checkpoint-1``) is a dict saved with :func:`torch.s
     optimizer_kind  "Adam" | "SGD"
     torch_rng       uint8 tensor (torch.get_rng_state)
     cuda_rng        list of uint8 tensors, empty without CUDA
+    rank_rng        (torchrun runs) every rank's RNG state, list of uint8 tensors in rank
+                    order (tlnet.distributed.gather_rng); absent in one-process runs
     extra           small dict of numbers and strings (precision, skipped fp16 steps)
     grad_scaler     the GradScaler's state dict (numbers) or None
 
@@ -103,7 +105,8 @@ def _cuda_count() -> int:
 
 # ------------------------------------------------------------------ writing
 
-def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=None, scaler=None) -> None:
+def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=None, scaler=None,
+                    rank_rng=None) -> None:
     """Write a checkpoint (layout in the module docstring) atomically: a crash leaves the
     previous file. Weights are float32 whatever ``train.precision`` (autocast never changes
     the stored parameters).
@@ -125,6 +128,8 @@ def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=N
         "extra": {str(k): v.item() if isinstance(v, np.generic) else v for k, v in (extra or {}).items()},
         "grad_scaler": scaler.state_dict() if scaler is not None else None,
     }
+    if rank_rng is not None:
+        state["rank_rng"] = [t.clone() for t in rank_rng]
     _check_plain(state, "checkpoint")
     with atomic_path(path) as tmp:
         torch.save(state, tmp)

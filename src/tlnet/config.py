@@ -126,6 +126,10 @@ class TrainConfig:
     precision: str = "bf16"
     channels_last: bool = True  # NHWC convolutions (faster with oneDNN and cuDNN)
     workers: int = 1  # DataLoader processes decoding and resizing frames ahead of the step; 0: in the step
+    # frames per step and process (the paper: 1). The losses are averaged over the step's frames;
+    # under torchrun a step takes batch_size frames on each of the K processes. stage_iters
+    # counts steps, and lr is not scaled by the batch (README, "Several frames per step")
+    batch_size: int = 1
 
 
 @dataclass
@@ -427,6 +431,7 @@ TRAIN_RULES = {
     "precision": _one_of(*PRECISIONS),
     "channels_last": _FLAG,
     "workers": _integer(0, " (0: frames load in the training step)"),
+    "batch_size": _integer(1, " (frames per step and process)"),
 }
 
 RULES = {**{f"model.{k}": r for k, r in MODEL_RULES.items()}, **{f"train.{k}": r for k, r in TRAIN_RULES.items()}}

@@ -13,9 +13,18 @@ Every file is written atomically (tlnet.atomic), the CSV logs by rewriting them 
 ``--resume`` first drops the log rows of iterations after last.pt's (an interrupted run
 logged them, and the resumed run logs them again), so a log never repeats an iteration.
 
+Batches and processes: a step takes ``train.batch_size`` frames per process, and under
+torchrun (tlnet.distributed) K processes share it: the step's global batch is the next
+K * batch_size frames of the frame order, rank r takes places r, r + K, ... of it, and
+each frame's random draws (flip, anchor and proposal sampling) are keyed by (seed,
+iteration, place), so the split does not change the step. The backbone runs a process's
+frames as one batch; the losses are averaged over the global batch. ``stage_iters``
+counts steps.
+
 Determinism: frame order comes from (seed, epoch), mini-batch sampling from
-(seed, iteration), and the torch RNG state (dropout) is saved in each checkpoint, so
-``--resume`` continues with exactly the step an uninterrupted run would take next.
+(seed, iteration[, place]), and the torch RNG state (dropout) of every rank is saved in
+each checkpoint, so ``--resume`` continues with exactly the step an uninterrupted run
+would take next (with as many processes as before).
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_write_text
+from . import distributed
 from .checkpoint import (
     check_resumable, checkpoint_config, load_checkpoint_file, load_weights, resolve_device, save_checkpoint,
 )
@@ -38,6 +48,8 @@ from .errors import TLNetError
 from .inference import predict_dataset
 from .model import precision as amp
 from .model.detector import TLNet, make_input
+from .model.inputs import Targets
+from .model.losses import LOSS_NAMES
 
 STAGE_NAMES = ("objectness", "rpn", "refinement", "sgd")
 MAX_SKIPPED_IN_A_ROW = 50  # fp16: consecutive overflowing steps after which the loss is reported
@@ -206,8 +218,6 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     (``train.key=value`` strings, e.g. a longer ``train.stage_iters``) are applied to it,
     while ``model.*`` overrides are refused because the saved weights fix the model.
     """
-    from tqdm import tqdm
-
     out = Path(out_dir)
     if not resume:
         resolve_device(cfg.train.device, "train.device")  # a bad device fails before the run folder is made
@@ -233,22 +243,45 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         validate(saved)
         cfg = saved
     # from here on cfg is the run's configuration (the checkpoint's one on resume)
-    device = resolve_device(cfg.train.device, "train.device")
-    if resume and resume_overrides:
+    ctx, device = distributed.setup(cfg.train.device)
+    try:
+        return _train(cfg, ctx, device, data_root, split, out, state, val_split, progress, max_iterations,
+                      bool(resume and resume_overrides))
+    finally:
+        distributed.teardown(ctx)
+
+
+def _frame_rng(seed: int, iteration: int, place: int, global_batch: int) -> np.random.Generator:
+    """The generator of one frame's random draws in a step: keyed by its place in the step's
+    global batch (one frame per step keeps the key of earlier versions, so their runs repeat)."""
+    key = [seed, 1_000_003, iteration] if global_batch == 1 else [seed, 1_000_003, iteration, place]
+    return np.random.default_rng(key)
+
+
+def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_split, progress, max_iterations,
+           rewrite_config: bool) -> dict:
+    from tqdm import tqdm
+
+    last = out / "last.pt"
+    main = ctx.main
+    if main and rewrite_config:
         atomic_write_text(out / "config.json", cfg.to_json())
     torch.manual_seed(cfg.train.seed)
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
     stereo = cfg.model.mode == "stereo"
     ds = KittiDataset(data_root, split, stereo=stereo)
-    if not resume:
+    if state is None:
         if len(cfg.model.classes) != 1:
             raise TLNetError("only one class per model is supported (model.classes)")
         cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])
         validate(cfg)  # the size comes from the labels: a degenerate set must not reach the checkpoints
-        atomic_write_text(out / "config.json", cfg.to_json())
+        if main:
+            atomic_write_text(out / "config.json", cfg.to_json())
     model = TLNet(cfg.model).to(device)
-    model.set_precision(cfg.train.precision, cfg.train.channels_last)
+    model.set_precision(cfg.train.precision, cfg.train.channels_last, notice=main)
+    if ctx.rank > 0:  # its own dropout masks (the weights come from rank 0 through DDP)
+        torch.manual_seed((cfg.train.seed * 1_000_003 + ctx.rank) % 2 ** 63)
     scaler = amp.grad_scaler(model.precision, device)
     total = int(sum(cfg.train.stage_iters))
     start = 0
@@ -266,15 +299,23 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         try:
             if scaler is not None and state.get("grad_scaler"):
                 scaler.load_state_dict(state["grad_scaler"])
-            torch.set_rng_state(state["torch_rng"])
-            if state.get("cuda_rng") and torch.cuda.is_available():
-                torch.cuda.set_rng_state_all(state["cuda_rng"])
+            ranks = state.get("rank_rng") or []
+            if ctx.distributed and len(ranks) == ctx.world:
+                distributed.set_rng(ranks[ctx.rank], device)
+            elif ctx.main:
+                torch.set_rng_state(state["torch_rng"])
+                if state.get("cuda_rng") and torch.cuda.is_available():
+                    torch.cuda.set_rng_state_all(state["cuda_rng"])
+            else:  # resumed with another number of processes: dropout continues from a fresh key
+                torch.manual_seed((cfg.train.seed * 1_000_003 + ctx.rank + 7919 * start) % 2 ** 63)
         except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
             raise TLNetError(f"the checkpoint's random-number or gradient-scaler state is unusable "
                              f"({type(exc).__name__})", last) from None
         # rows an interrupted run logged after this checkpoint are logged again below
-        for log in ("metrics.csv", "val.csv"):
-            _drop_rows_after(out / log, start)
+        if main:
+            for log in ("metrics.csv", "val.csv"):
+                _drop_rows_after(out / log, start)
+    net = distributed.wrap(model, ctx)
     names = set(cfg.model.classes)
     eligible = [i for i, fid in enumerate(ds.ids)
                 if not cfg.train.skip_empty or any(t in names for t in ds.labels(fid).types)]
@@ -287,33 +328,56 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     skipped = int((state.get("extra") or {}).get("skipped_steps", 0)) if state is not None else 0  # fp16 steps skipped
     streak = 0  # consecutive skipped steps
     t0 = time.time()
+    per_rank = cfg.train.batch_size
+    global_batch = ctx.world * per_rank
     bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
-               disable=not progress, dynamic_ncols=True)
+               disable=not (progress and main), dynamic_ncols=True)
     val_rows = []
 
     orders = {}
 
-    def frame_index(it):
-        epoch, pos = divmod(it, len(eligible))
+    def frame_index(position):
+        """Frame of a place in the run's frame order (epoch after epoch of permutations)."""
+        epoch, pos = divmod(position, len(eligible))
         if epoch not in orders:
             orders[epoch] = np.random.default_rng([cfg.train.seed, epoch]).permutation(len(eligible))
         return eligible[orders[epoch][pos]]
 
-    frames = frame_stream(cache, [(it, frame_index(it)) for it in range(start, stop)], cfg.train.workers)
-    for it, inp in zip(bar, (inp for _, inp in frames)):
+    # this rank's places in each step's global batch, and the frames there
+    places = range(ctx.rank, global_batch, ctx.world)
+    jobs = [((it, j), frame_index(it * global_batch + j)) for it in range(start, stop) for j in places]
+
+    def steps():
+        batch = []
+        for (it, j), inp in frame_stream(cache, jobs, cfg.train.workers):
+            batch.append((j, inp))
+            if len(batch) == per_rank:
+                yield it, batch
+                batch = []
+
+    for it, (_, batch) in zip(bar, steps()):
         stage = stage_of(it, cfg.train.stage_iters)
         if stage == 4 and not isinstance(optimizer, torch.optim.SGD):
             optimizer = make_optimizer(model, cfg, 4)
-        rng = np.random.default_rng([cfg.train.seed, 1_000_003, it])
-        if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
-            inp = inp.flip()
-        losses = model.forward_train(inp, stage, rng)
+        frames, targets = [], []
+        for j, inp in batch:
+            rng = _frame_rng(cfg.train.seed, it, j, global_batch)
+            if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
+                inp = inp.flip()
+            frames.append(inp)
+            targets.append(Targets.of(inp, rng))
+        losses = net(frames, targets, stage=stage)
         loss = sum(losses.values())
+        # the step's loss terms averaged over every rank's frames: what is logged, and one
+        # finiteness test all ranks agree on
+        terms = distributed.mean(ctx, torch.stack([v.detach().float() for v in losses.values()]))
+        step_losses = dict(zip(losses, terms.tolist()))
+        finite = bool(torch.isfinite(terms).all())
         # with fp16 an overflow is the GradScaler's to skip (it lowers the scale); a loss that
         # stays non-finite, or any in fp32/bf16, is a real problem
-        if not torch.isfinite(loss) and (scaler is None or streak >= MAX_SKIPPED_IN_A_ROW):
-            raise TLNetError(f"loss became {float(loss)} at iteration {it} (frame {inp.frame_id}); "
-                             "lower train.lr or check the data", out)
+        if not finite and (scaler is None or streak >= MAX_SKIPPED_IN_A_ROW):
+            raise TLNetError(f"loss became {sum(step_losses.values())} at iteration {it} (frames "
+                             f"{', '.join(f.frame_id for f in frames)}); lower train.lr or check the data", out)
         optimizer.zero_grad(set_to_none=True)
         if scaler is None:
             loss.backward()
@@ -333,34 +397,44 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
             dropped = scaler.get_scale() < scale  # the scale only drops on a skipped step
             skipped += int(dropped)
             streak = streak + 1 if dropped else 0
-        for k, v in losses.items():
-            v = float(v.detach())
+        for k, v in step_losses.items():
             smoothed[k] = 0.9 * smoothed.get(k, v) + 0.1 * v
         done = it + 1
-        if done % cfg.train.log_every == 0 or done == stop:
+        if main and (done % cfg.train.log_every == 0 or done == stop):
             bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in smoothed.items()},
                              **({"skipped": skipped} if scaler is not None else {})})
             _log_row(out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
-                                           **{k: f"{float(losses.get(k, torch.zeros(())).detach()):.5f}" for k in (
-                                               "objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box",
-                                               "refine_ori")},
+                                           **{k: f"{step_losses.get(k, 0.0):.5f}" for k in LOSS_NAMES},
                                            "precision": model.precision, "skipped_steps": skipped})
         if done % cfg.train.checkpoint_every == 0 or done == stop:
-            save_checkpoint(last, model, optimizer, cfg, done, scaler=scaler,
-                            extra={"precision": model.precision, "skipped_steps": skipped})
+            _checkpoint(last, model, optimizer, cfg, done, scaler, skipped, ctx, device)
         if val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < total and stage >= 3:
-            val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
+            if main:
+                val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
+            distributed.barrier(ctx)
             model.train()
     bar.close()
     seconds = time.time() - t0
     if stop == total:
-        save_checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler=scaler,
-                        extra={"precision": model.precision, "skipped_steps": skipped})
-        if val_split:
+        _checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler, skipped, ctx, device)
+        if val_split and main:
             val_rows.append(_validate(model, cfg, data_root, val_split, out, total))
+    distributed.barrier(ctx)
     return {"iterations": stop - start, "seconds": seconds, "iterations_per_second": (stop - start) / max(seconds, 1e-9),
-            "losses": smoothed, "val": val_rows, "config": cfg, "precision": model.precision,
-            "skipped_steps": skipped}
+            "frames_per_second": (stop - start) * global_batch / max(seconds, 1e-9), "losses": smoothed,
+            "val": val_rows, "config": cfg, "precision": model.precision, "skipped_steps": skipped,
+            "world_size": ctx.world, "batch_size": per_rank}
+
+
+def _checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, scaler, skipped: int, ctx,
+                device) -> None:
+    """Rank 0 writes the checkpoint (with every rank's RNG state under torchrun); all ranks
+    take part in gathering those states."""
+    rank_rng = distributed.gather_rng(ctx, device) if ctx.distributed else None
+    if ctx.main:
+        save_checkpoint(path, model, optimizer, cfg, iteration, scaler=scaler, rank_rng=rank_rng,
+                        extra={"precision": model.precision, "skipped_steps": skipped, "world_size": ctx.world,
+                               "batch_size": cfg.train.batch_size})
 
 
 def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: int) -> dict:

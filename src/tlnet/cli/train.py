@@ -7,7 +7,9 @@ def register(sub) -> None:
     p = sub.add_parser("train", help="train a mono or stereo detector with the paper's staged schedule",
                        description="Stages: objectness only, + 3D RPN, + refinement (Adam), then SGD fine-tuning. "
                                    "Checkpoints (atomic) go to RUN/last.pt every train.checkpoint_every iterations "
-                                   "and RUN/final.pt at the end; --resume continues exactly.")
+                                   "and RUN/final.pt at the end; --resume continues exactly. Several processes: "
+                                   "torchrun --standalone --nproc_per_node=K -m tlnet train ... (gloo on the CPU, "
+                                   "nccl on CUDA; each step takes K x train.batch_size frames).")
     p.add_argument("--data", required=True, help="dataset root (KITTI layout)")
     p.add_argument("--split", default="train", help="training split (default: train)")
     p.add_argument("--val-split", default=None, help="split for validation AP (e.g. val); none by default")
@@ -26,19 +28,26 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..checkpoint import resolve_device
     from ..config import make_config
+    from ..distributed import launched_rank
     from ..training import train
+
+    main = launched_rank() == 0  # under torchrun only rank 0 prints
 
     # on --resume the checkpoint's configuration is used (this one only supplies --mode, which must match
     # the checkpoint's); --set may change train.* settings only
     cfg = make_config(args.preset, [] if args.resume else args.overrides, mode=args.mode)
     if not args.resume:
         resolve_device(cfg.train.device, "train.device")  # before printing the config and loading data
-        print("resolved config:\n" + cfg.to_json())
+        if main:
+            print("resolved config:\n" + cfg.to_json())
     res = train(cfg, args.data, args.split, args.out, resume=args.resume, val_split=args.val_split,
                 progress=not args.no_progress, max_iterations=args.max_iterations,
                 resume_overrides=args.overrides if args.resume else ())
+    if not main:
+        return 0
     print(f"trained {res['iterations']} iterations in {res['seconds']:.0f} s "
-          f"({res['iterations_per_second']:.2f} it/s); checkpoint: {args.out}/last.pt")
+          f"({res['iterations_per_second']:.2f} it/s, {res['frames_per_second']:.2f} frames/s"
+          f"{', %d processes' % res['world_size'] if res['world_size'] > 1 else ''}); checkpoint: {args.out}/last.pt")
     for row in res["val"]:
         print("validation: " + ", ".join(f"{k} {v}" for k, v in row.items()))
     return 0

@@ -1,0 +1,47 @@
+"""Target assignment for both box stages: which boxes are positives or negatives of
+which ground truth (one matcher), and the balanced sample that trains a head (one sampler).
+
+The RPN matches anchors and the refinement matches proposals the same way: axis-aligned
+bird's-eye-view IoU with the ground truth turned to the nearest axis (the official code's
+"ortho-rotated" boxes). Everything is numpy on the CPU: a few thousand boxes x G.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .anchors import iou_bev_axis_aligned, to_axis_aligned
+
+
+def match(boxes: np.ndarray, gt: np.ndarray, pos_iou: float, neg_iou: float, keep_best: bool = False) -> tuple:
+    """Assign (N, 7) boxes to (G, 7) ground truths by axis-aligned BEV IoU.
+
+    Returns (pos (N,) bool, neg (N,) bool, best (N,) index of each box's best ground truth).
+    pos: IoU >= pos_iou; neg: IoU < neg_iou and not positive; boxes in between are neither.
+    ``keep_best`` (the RPN): each ground truth's best-overlapping box is positive too, so
+    far or off-grid objects still train. Without ground truth every box is negative.
+    """
+    n = len(boxes)
+    if len(gt) == 0 or n == 0:
+        return np.zeros(n, bool), np.ones(n, bool), np.zeros(n, np.int64)
+    iou = iou_bev_axis_aligned(to_axis_aligned(boxes), to_axis_aligned(gt))
+    best = iou.argmax(axis=1)
+    max_iou = iou[np.arange(n), best]
+    pos = max_iou >= pos_iou
+    if keep_best:
+        top = iou.argmax(axis=0)
+        pos[top[iou[top, np.arange(len(gt))] > 0]] = True
+    neg = (max_iou < neg_iou) & ~pos
+    return pos, neg, best
+
+
+def sample(pos: np.ndarray, neg: np.ndarray, batch: int, fraction: float, rng) -> tuple:
+    """Balanced mini-batch: at most batch*fraction positives, negatives fill the rest.
+    Returns (positive indices, negative indices), each sorted."""
+    pos_idx = np.flatnonzero(pos)
+    neg_idx = np.flatnonzero(neg)
+    n_pos = min(len(pos_idx), int(batch * fraction))
+    pos_idx = rng.choice(pos_idx, n_pos, replace=False) if n_pos < len(pos_idx) else pos_idx
+    n_neg = min(len(neg_idx), batch - n_pos)
+    neg_idx = rng.choice(neg_idx, n_neg, replace=False) if n_neg < len(neg_idx) else neg_idx
+    return np.sort(pos_idx), np.sort(neg_idx)
