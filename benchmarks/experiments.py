@@ -14,7 +14,10 @@ seed-to-seed spread (3-5 AP for one seed on synthetic data).
 The ablation of the ``cpu`` preset (832x256, issue 15): ``mono_30`` (mono with the
 ``cpu`` preset's own mono schedule, 8,800 iterations: 30 minutes alone, equal wall time
 with stereo), ``mono_eq`` (mono at stereo's 4,600 iterations: equal iterations),
-``stereo``, ``stereo_official``, ``add``, ``concat`` (all at 4,600).
+``stereo``, ``stereo_official``, ``add``, ``concat`` (all at 4,600). ``three`` (issue 18):
+Car, Pedestrian and Cyclist in one stereo model, to hold against ``stereo`` (Car only);
+when a row has other classes than Car, a table of every class at KITTI's thresholds
+(moderate, R11 and R40) follows.
 
 Older rows (measured with the 416x128 ``cpu`` preset of earlier versions): ``mono`` (baseline); ``stereo`` (TLNet, coherence reweighting); ``add`` and
 ``concat`` (stereo with plain addition / concatenation in both stages); ``stereo_s28``
@@ -42,9 +45,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
-from tlnet.demo import paper_tables
+from tlnet.evaluation.report import build_report, class_table, paper_tables, seed_summary  # noqa: F401
 
 CPU_STEREO_ITERS = "400,800,3000,400"  # tlnet.config.CPU_STEREO_ITERS
 
@@ -66,6 +68,8 @@ ROWS = {  # the extra tlnet train arguments of each row
     "mono_long": ["--mode", "mono", "--set", "train.stage_iters=650,1350,4550,650"],
     # mono alone on both cores: 12,000 iterations project to 25.6 min (benchmarks/train_speed.py)
     "mono_12k": ["--mode", "mono", "--set", "train.stage_iters=1100,2200,7600,1100"],
+    # Car, Pedestrian and Cyclist in one model (issue 18); compare its Car AP with `stereo`
+    "three": ["--mode", "stereo", "--set", "model.classes=Car,Pedestrian,Cyclist"],
     # the same TLNet row with another seed: how far one seed's AP can move
     "stereo_seed1": ["--mode", "stereo", "--set", "train.seed=1"],
     "stereo_seed2": ["--mode", "stereo", "--set", "train.seed=2"],
@@ -89,26 +93,6 @@ def without_model_sets(argv: list) -> list:
         out.append(argv[i])
         i += 1
     return out
-
-
-SUMMARY = (("3d", "0.5", "AP_3D@0.5"), ("3d", "0.3", "AP_3D@0.3"), ("bev", "0.5", "AP_BEV@0.5"),
-           ("loc", "1.0", "AP_LOC@1m"))
-
-
-def seed_summary(results: dict, rows: list, seeds: list, key: str = "R11") -> str:
-    """Markdown: per row, moderate AP of each seed and mean +- std (population) over seeds."""
-    head = "| row | seeds | " + " | ".join(f"{label} mod: per seed; mean +- std" for _, _, label in SUMMARY) + " |"
-    lines = [head, "|---|---|" + "---|" * len(SUMMARY)]
-    for name in rows:
-        have = [s for s in seeds if f"{name}_s{s}" in results]
-        if not have:
-            continue
-        cells = []
-        for metric, t, _ in SUMMARY:
-            v = np.array([results[f"{name}_s{s}"]["Car"][metric][t][key]["moderate"] for s in have])
-            cells.append(" / ".join(f"{x:.2f}" for x in v) + f"; {v.mean():.2f} +- {v.std():.2f}")
-        lines.append(f"| {name} | {','.join(map(str, have))} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
 
 
 def main() -> None:
@@ -152,10 +136,9 @@ def main() -> None:
                          "--split", str(Path(args.data) / "ImageSets" / f"{args.val_split}.txt"), "--json", str(ev)])
             timing[key] = {"train_s": round(t_train), "infer_s": round(t_infer)}
         results[key] = json.loads(ev.read_text())
-    print(f"\nCar, {args.val_split} split, R11 (easy / moderate / hard)\n")
-    print(paper_tables(results) + "\n")
-    if args.seeds:
-        print(seed_summary(results, args.rows.split(","), seeds) + "\n")
+    # the tables come from the run folders (tlnet.evaluation.report, as `tlnet report` prints them)
+    print(f"\n{args.val_split} split\n")
+    print(build_report([out / (name if seed is None else f"{name}_s{seed}") for name, seed in runs]) + "\n")
     if timing:
         print("wall time (s): " + json.dumps(timing))
 

@@ -43,9 +43,9 @@ What it does, one printed line per phase (``[  12.3 s] ...``, seconds since the 
 
 Why a relative tolerance (default 5 %) and not exact agreement: the CPU (oneDNN) and the GPU
 (cuDNN) pick different convolution algorithms (implicit GEMM, Winograd, FFT) that sum in
-different orders, and by default PyTorch lets cuDNN run float32 convolutions in TF32
-(10-bit mantissa, about 1e-3 relative error per layer; the summary prints the flag). The
-differences grow through the 13 VGG layers and are then amplified by discrete steps: the
+different orders (TF32 is switched off for the loss check, so both sides compute in
+float32; the timing runs keep torch's default, which lets cuDNN use TF32, and the summary
+prints that flag). The differences grow through the 13 VGG layers and are then amplified by discrete steps: the
 objectness threshold and the anchor cap keep the highest-probability anchors, and NMS and
 the top-K proposals are selections, so a score a hair apart can swap an anchor or proposal
 and with it the sampled boxes; after the first update Adam divides by the root of tiny
@@ -403,6 +403,17 @@ class Check:
         sets = ["train.precision=fp32", "model.dropout=0", f"train.stage_iters={','.join(map(str, stages))}",
                 "train.log_every=1"]
         runs = {}
+        # TF32 off for the comparison: it is a float32-vs-float32 check (the timing runs keep torch's default)
+        tf32 = (torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32)
+        torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+        try:
+            self._compare_runs(runs, stages, sets)
+        finally:
+            torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = tf32
+        self._report_compare(runs, same, rtol, atol)
+
+    def _compare_runs(self, runs: dict, stages, sets) -> None:
+        a = self.args
         for where, dev in (("cpu", "cpu"), ("device", a.device)):
             out = self.work / f"compare_{where}"
             self.clock.say(f"loss check: {where} run, {a.compare_iters} iterations (stages "
@@ -414,6 +425,9 @@ class Check:
             if where == "device":
                 self.record_peak("loss check")
             runs[where] = read_metrics(out / "metrics.csv")
+
+    def _report_compare(self, runs: dict, same: bool, rtol: float, atol: float) -> None:
+        a = self.args
         res = compare_losses(runs["cpu"], runs["device"], a.compare_iters, rtol, atol)
         res.update(status="PASS" if res["passed"] else "FAIL", rtol=rtol, atol=atol, same_device=same)
         self.loss_check = res
@@ -534,7 +548,8 @@ def parse_args(argv=None):
     ap.add_argument("--atol", type=float, default=1e-3, help="absolute floor of the loss check (default 1e-3)")
     ap.add_argument("--budget-s", type=float, default=420.0, help="wall-clock budget in seconds (default 420)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the frames and of training (default 0)")
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default: the CPUs this process may use; 0: torch's default)")
     ap.add_argument("--work", default=None, help="folder for frames and runs (must be empty or new; kept); "
                                                  "default: a temporary folder, removed at the end")
     ap.add_argument("--json", default=None, help="also write the summary as JSON to this file")
@@ -544,6 +559,8 @@ def parse_args(argv=None):
     for name in ("frames", "iters", "compare_iters"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be at least 1")
+    if args.threads is None:  # a container's CPU quota, not the host's core count
+        args.threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if args.rtol < 0 or args.atol < 0 or args.budget_s <= 0 or args.threads < 0:
         ap.error("--rtol, --atol and --threads must be >= 0, --budget-s > 0")
     return args

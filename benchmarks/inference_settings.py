@@ -40,8 +40,8 @@ def run_variant(model, frames, inputs, overrides, base_cfg) -> dict:
     model.cfg = cfg.model
     total, backbone, outs = time_frames(model, inputs)
     anchors = [out["num_anchors"] for out in outs]
-    dets = [to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, cfg.model.classes[0])
-            for frame, out in zip(frames, outs)]
+    dets = [to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size,
+                       [cfg.model.classes[k] for k in out["labels"]]) for frame, out in zip(frames, outs)]
     ap = evaluate([f.labels for f in frames], dets)["Car"]
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
     return {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),

@@ -43,3 +43,19 @@ def test_depth_probe_slides_along_the_left_ray():
         w0 = np.diff(project_box3d_to_2d(box, P2, (1242, 375))[0][0, [0, 2]])
         w1 = np.diff(project_box3d_to_2d(moved, P2, (1242, 375))[0][0, [0, 2]])
         assert (w1 < w0) == (dz > 0)
+
+
+def test_experiments_class_table_reads_each_class_at_its_kitti_threshold():
+    exp = _load("experiments")
+
+    def entry(v):
+        return {"R11": {"easy": v, "moderate": v, "hard": v}, "R40": {"easy": v + 1, "moderate": v + 1, "hard": v + 1}}
+
+    res = {"Car": {"3d": {"0.7": entry(10.0), "0.5": entry(30.0)}, "bev": {"0.7": entry(20.0), "0.5": entry(40.0)}},
+           "Pedestrian": {"3d": {"0.5": entry(5.0)}, "bev": {"0.5": entry(7.0)}},
+           "meta": {"classes": {"Pedestrian": {"ground_truths": {"moderate": 461}}}}}
+    lines = exp.class_table({"three": res}).splitlines()
+    assert lines[2] == "| three | Car @ 0.7 |  | 10.00 / 11.00 | 20.00 / 21.00 |"
+    assert lines[3] == "| three | Car @ 0.5 |  | 30.00 / 31.00 | 40.00 / 41.00 |"
+    assert lines[4] == "| three | Pedestrian @ 0.5 | 461 | 5.00 / 6.00 | 7.00 / 8.00 |"
+    assert len(lines) == 5  # no Cyclist in this result

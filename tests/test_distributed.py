@@ -2,6 +2,7 @@
 batch's losses as the mean of its frames', and torchrun runs on the CPU (gloo) that match
 one process and resume after a checkpoint."""
 
+import copy
 import csv
 import os
 import subprocess
@@ -133,6 +134,49 @@ def test_a_two_frame_batch_lowers_the_loss(scene):
     assert np.mean(seen[-3:]) < 0.8 * np.mean(seen[:3]), seen
 
 
+# ------------------------------------------------------------------ which frames and draws a rank gets
+
+
+def test_each_place_of_a_step_draws_from_its_own_generator():
+    from tlnet.training import _frame_rng
+
+    draws = {j: tuple(_frame_rng(0, 5, j, 4).random(3)) for j in range(4)}
+    assert len(set(draws.values())) == 4  # frames of one step draw independently
+    assert tuple(_frame_rng(0, 5, 2, 4).random(3)) == draws[2]  # keyed, so repeatable on any rank
+    assert tuple(_frame_rng(0, 6, 2, 4).random(3)) != draws[2]
+    # one frame per step keeps the key of earlier versions (their runs repeat)
+    assert _frame_rng(0, 5, 0, 1).random() == np.random.default_rng([0, 1_000_003, 5]).random()
+
+
+def test_rank_r_takes_places_r_r_plus_k_of_each_global_batch(scene, tmp_path, monkeypatch):
+    from tlnet import training
+    from tlnet.distributed import Context
+
+    class Stop(Exception):
+        pass
+
+    seen = {}
+
+    def stream(cache, jobs, workers):  # records the rank's jobs, then stops before any collective
+        seen["jobs"] = list(jobs)
+        raise Stop
+        yield
+
+    monkeypatch.setattr(training, "frame_stream", stream)
+    monkeypatch.setattr(training.distributed, "wrap", lambda model, ctx: model)  # no process group here
+    cfg = make_config("tiny", ["train.batch_size=2", "train.threads=0"], mode="stereo")  # 0: keeps torch's threads
+    places = {}
+    for rank in (0, 1):
+        out = tmp_path / f"rank{rank}"
+        out.mkdir()
+        with torch.random.fork_rng(), pytest.raises(Stop):  # _train seeds the global RNG
+            training._train(copy.deepcopy(cfg), Context(rank, 2), torch.device("cpu"), scene, "train", out,
+                            None, None, False, 3, False)
+        places[rank] = [job for job, _ in seen["jobs"]]
+    assert places[0] == [(it, j) for it in range(3) for j in (0, 2)]
+    assert places[1] == [(it, j) for it in range(3) for j in (1, 3)]
+
+
 # ------------------------------------------------------------------ torchrun (gloo, 2 processes)
 
 
@@ -197,3 +241,18 @@ def test_a_ddp_run_stopped_after_a_checkpoint_resumes_exactly(scene, tmp_path):
     assert max(diff.values()) < 1e-6, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
     logged = [r["iteration"] for r in csv.DictReader(open(part / "metrics.csv"))]
     assert logged == [str(i) for i in range(1, 9)]
+
+
+def test_resuming_with_another_global_batch_is_refused(scene, tmp_path):
+    from tlnet.errors import TLNetError
+    from tlnet.training import train
+
+    out = tmp_path / "run"
+    train(make_config("tiny", ["train.threads=0"], mode="stereo"), scene, "train", out, progress=False,
+          max_iterations=4)
+    before = (out / "last.pt").read_bytes(), (out / "config.json").read_text()
+    with pytest.raises(TLNetError, match=r"1 process\(es\) x 1 frame\(s\) per step.*now 1 x 2") as err:
+        train(make_config("tiny", mode="stereo"), scene, "train", out, resume=True, progress=False,
+              resume_overrides=["train.batch_size=2"])
+    assert "\n" not in str(err.value)
+    assert ((out / "last.pt").read_bytes(), (out / "config.json").read_text()) == before  # nothing written

@@ -13,6 +13,8 @@ A checkpoint (format ``tlnet-checkpoint-1``) is a dict saved with :func:`torch.s
     cuda_rng        list of uint8 tensors, empty without CUDA
     rank_rng        (torchrun runs) every rank's RNG state, list of uint8 tensors in rank
                     order (tlnet.distributed.gather_rng); absent in one-process runs
+    provenance      (from 0.1.0 on) what produced it: commit, libraries, threads, device,
+                    precision, command, wall time (tlnet.provenance); absent in older files
     extra           small dict of numbers and strings (precision, skipped fp16 steps)
     grad_scaler     the GradScaler's state dict (numbers) or None
 
@@ -106,7 +108,7 @@ def _cuda_count() -> int:
 # ------------------------------------------------------------------ writing
 
 def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=None, scaler=None,
-                    rank_rng=None) -> None:
+                    rank_rng=None, provenance=None) -> None:
     """Write a checkpoint (layout in the module docstring) atomically: a crash leaves the
     previous file. Weights are float32 whatever ``train.precision`` (autocast never changes
     the stored parameters).
@@ -130,6 +132,8 @@ def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=N
     }
     if rank_rng is not None:
         state["rank_rng"] = [t.clone() for t in rank_rng]
+    if provenance is not None:
+        state["provenance"] = dict(provenance)
     _check_plain(state, "checkpoint")
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
@@ -149,7 +153,9 @@ def _check_plain(obj, where: str) -> None:
         for i, v in enumerate(obj):
             _check_plain(v, f"{where}[{i}]")
     elif not isinstance(obj, _PLAIN) or (isinstance(obj, torch.Tensor) and type(obj) is not torch.Tensor
-                                          and not isinstance(obj, torch.nn.Parameter)):
+                                          and not isinstance(obj, torch.nn.Parameter)) \
+            or (isinstance(obj, (str, int, float)) and type(obj) not in (str, int, float, bool)):
+        # a subclass of a plain type (torch.__version__ is a TorchVersion str) pickles by its class
         raise TypeError(f"{where}: a {type(obj).__module__}.{type(obj).__name__} cannot be stored in a checkpoint "
                         "(only tensors, dicts, lists, tuples, str, int, float, bool and None load safely)")
 

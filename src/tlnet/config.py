@@ -51,12 +51,18 @@ class ModelConfig:
     objectness_threshold: float = 0.3  # keep anchors whose cell probability passes it
     objectness_fallback: float = 0.01  # threshold used when no anchor passes
     # -- 3D anchors on the ground plane
+    # one model detects 1-3 of Car, Pedestrian, Cyclist (the paper: Car only)
     classes: tuple = ("Car",)
     anchor_stride: float = 0.25
+    # anchor stride of Pedestrian and Cyclist; 0: anchor_stride. A footprint of 0.66 x 0.84 m
+    # needs a finer grid than a car's: half a metre off is a BEV IoU near 0.2 (README)
+    anchor_stride_small: float = 0.0
     anchor_depth: tuple = (0.0, 70.0)
     anchor_lateral: tuple = (-40.0, 40.0)  # x range before the frustum test
     anchor_min_depth: float = 1.0  # anchors nearer than this (centre depth) are dropped
-    anchor_size: tuple = (1.53, 1.63, 3.88)  # (h, w, l) class mean; recomputed from the training labels
+    # (h, w, l) class mean per class, in the order of classes (3 numbers per class); recomputed
+    # from the training labels
+    anchor_size: tuple = (1.53, 1.63, 3.88)
     max_anchors: int = 60000  # cap after the objectness filter (highest probability first)
     # -- RPN
     rpn_roi_size: int = 5
@@ -170,6 +176,7 @@ def _cpu() -> Config:
     # anchors that pass the filter under the cap.
     m.objectness_radius = 1.2
     m.anchor_stride = 0.5
+    m.anchor_stride_small = 0.25
     m.dropout = 0.2  # short schedules learn faster with less dropout
     # s_i on the heads' own crops: finer crops (e.g. 1,4 = 28x28 for refinement) scored higher
     # on synthetic data but more than double a training step on this CPU (RoIAlign backward),
@@ -248,8 +255,28 @@ def make_config(preset: str = "cpu", overrides=(), mode: str | None = None) -> C
         cfg.train.stage_iters = MODE_SCHEDULES[preset][cfg.model.mode]
     for item in overrides:
         apply_override(cfg, item)
+    if len(cfg.model.anchor_size) != 3 * len(cfg.model.classes) and \
+            not any(str(item).strip().startswith("model.anchor_size") for item in overrides):
+        # other classes than the preset's: KITTI's class means until training measures its own
+        cfg.model.anchor_size = tuple(v for c in cfg.model.classes for v in KITTI_MEAN_SIZES.get(c, (1.0, 1.0, 1.0)))
     validate(cfg)
     return cfg
+
+
+# KITTI training-set means (h, w, l), metres: the anchor sizes a config starts from
+KITTI_MEAN_SIZES = {"Car": (1.53, 1.63, 3.88), "Pedestrian": (1.76, 0.66, 0.84), "Cyclist": (1.74, 0.60, 1.76)}
+SMALL_CLASSES = ("Pedestrian", "Cyclist")  # anchors at model.anchor_stride_small
+
+
+def class_sizes(m) -> list:
+    """[(h, w, l), ...] of a ModelConfig's classes, from its flat anchor_size."""
+    a = tuple(m.anchor_size)
+    return [tuple(a[3 * k: 3 * k + 3]) for k in range(len(a) // 3)]
+
+
+def class_stride(m, cls: str) -> float:
+    """The anchor stride of one class."""
+    return m.anchor_stride_small if cls in SMALL_CLASSES and m.anchor_stride_small > 0 else m.anchor_stride
 
 
 def _parse(text: str, current, name: str):
@@ -362,10 +389,12 @@ MODEL_RULES = {
     "objectness_box_fraction": _between(0, 0.5),
     "objectness_threshold": _FRACTION,
     "objectness_fallback": _FRACTION,
-    # one class: the refinement head's labels and the inference output know only classes[0]
-    "classes": _entries(1, lambda x: x in EVALUATED_CLASSES,
-                        f"one class of {', '.join(EVALUATED_CLASSES)} (the classes the KITTI evaluation scores)"),
+    "classes": ((lambda v: isinstance(v, (tuple, list)) and 1 <= len(v) <= len(EVALUATED_CLASSES)
+                 and len(set(v)) == len(v) and all(x in EVALUATED_CLASSES for x in v)),
+                f"1 to 3 different classes of {', '.join(EVALUATED_CLASSES)} (the classes the KITTI evaluation "
+                "scores)"),
     "anchor_stride": _positive(),
+    "anchor_stride_small": _non_negative(" (0: model.anchor_stride)"),
     "anchor_depth": _entries(2, _is_number, "(near, far) metres with 0 <= near < far",
                              pair_ok=lambda near, far: 0 <= near < far),
     # x is lateral: left of the camera is negative
@@ -373,7 +402,10 @@ MODEL_RULES = {
                                pair_ok=lambda left, right: left < right),
     # 0 or less would keep anchors on or behind the camera, whose projections are meaningless
     "anchor_min_depth": _positive(),
-    "anchor_size": _entries(3, lambda x: _is_number(x) and x > 0, "3 numbers > 0 ((h, w, l) metres)"),
+    # the count per class is checked against model.classes in validate()
+    "anchor_size": ((lambda v: isinstance(v, (tuple, list)) and len(v) >= 3 and len(v) % 3 == 0
+                     and all(_is_number(x) and x > 0 for x in v)),
+                    "3 numbers > 0 per class ((h, w, l) metres, classes in order)"),
     "max_anchors": _integer(1),
     "rpn_roi_size": _integer(1),
     "roi_sampling": _integer(1),
@@ -455,6 +487,9 @@ def validate(cfg: Config) -> None:
         pos, neg = getattr(m, f"{stage}_pos_iou"), getattr(m, f"{stage}_neg_iou")
         if neg > pos:  # a box between the two would be a positive and a negative at once
             raise TLNetError(f"model.{stage}_neg_iou must be <= model.{stage}_pos_iou, got {neg} > {pos}")
+    if len(m.anchor_size) != 3 * len(m.classes):
+        raise TLNetError(f"model.anchor_size must hold 3 numbers (h, w, l) for each of the {len(m.classes)} "
+                         f"classes {','.join(m.classes)}, got {len(m.anchor_size)}")
     if m.anchor_min_depth >= m.anchor_depth[1]:
         raise TLNetError(f"model.anchor_min_depth must be below the far end of model.anchor_depth (no anchor would "
                          f"be left), got {m.anchor_min_depth} >= {m.anchor_depth[1]}")
@@ -465,7 +500,7 @@ def validate(cfg: Config) -> None:
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
 # trained with this value (not with today's default).
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
-                           "refine_jitter_copies": 0, "refine_depth_jitter": 0.0},
+                           "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones

@@ -22,24 +22,7 @@ from .errors import TLNetError
 
 MODES = ("mono", "stereo")
 PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
-TABLES = (("3d", ("0.3", "0.5", "0.7"), "AP_3D", "IoU"), ("bev", ("0.3", "0.5", "0.7"), "AP_BEV", "IoU"),
-          ("loc", ("2.0", "1.0", "0.5"), "AP_LOC", "m"))
-
-
-def paper_tables(results: dict, key: str = "R11") -> str:
-    """Markdown tables in the layout of the paper's Tables 1-3 (Car; rows = methods)."""
-    out = []
-    for metric, thresholds, name, unit in TABLES:
-        head = "| method | " + " | ".join(f"{name} {unit}={t} (E / M / H)" for t in thresholds) + " |"
-        lines = [head, "|---|" + "---|" * len(thresholds)]
-        for method, res in results.items():
-            cells = []
-            for t in thresholds:
-                v = res["Car"][metric][t][key]
-                cells.append(f"{v['easy']:.2f} / {v['moderate']:.2f} / {v['hard']:.2f}")
-            lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        out.append("\n".join(lines))
-    return "\n\n".join(out)
+from .evaluation.report import paper_tables
 
 
 def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,

@@ -100,7 +100,10 @@ def teardown(ctx: Context) -> None:
 
 def barrier(ctx: Context) -> None:
     if ctx.distributed:
-        dist.barrier()
+        if dist.get_backend() == "nccl":
+            dist.barrier(device_ids=[ctx.local_rank])
+        else:
+            dist.barrier()
 
 
 def mean(ctx: Context, values: torch.Tensor) -> torch.Tensor:
@@ -131,7 +134,7 @@ def set_rng(state: torch.Tensor, device: torch.device) -> None:
     """Restore one rank's state from :func:`gather_rng`."""
     cpu = torch.get_rng_state()
     torch.set_rng_state(state[: len(cpu)].clone())
-    if device.type == "cuda":
+    if device.type == "cuda" and len(state) > len(cpu):  # a CPU run resumed on CUDA has no CUDA part
         torch.cuda.set_rng_state(state[len(cpu):].clone(), device)
 
 

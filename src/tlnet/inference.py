@@ -8,6 +8,7 @@ lies entirely outside the image are dropped (the devkit's rule for result files)
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -49,15 +50,19 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
 # kept for callers of the old name: BatchNorm running statistics of old checkpoints are dropped
 
 
-def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls: str) -> Objects:
-    """KITTI result :class:`Objects` of predicted 3D boxes in one image."""
+def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls) -> Objects:
+    """KITTI result :class:`Objects` of predicted 3D boxes in one image; ``cls`` is the class
+    name of every box, or a sequence of one name per box."""
     if len(boxes) and not (np.isfinite(boxes).all() and np.isfinite(scores).all()):
         raise TLNetError("the model produced NaN or infinite boxes or scores")
     box2d, trunc = project_box3d_to_2d(boxes, P2, image_size)
     visible = np.isfinite(box2d).all(axis=1) & (trunc < 1.0) & (box2d[:, 2] > box2d[:, 0]) & (box2d[:, 3] > box2d[:, 1])
+    names = [cls] * len(visible) if isinstance(cls, str) else list(cls)
+    if len(names) != len(visible):
+        raise ValueError(f"{len(names)} class names for {len(visible)} boxes")
     boxes, scores, box2d = boxes[visible], scores[visible], box2d[visible]
     n = len(boxes)
-    return Objects(types=[cls] * n, truncated=np.full(n, -1.0), occluded=np.full(n, -1, dtype=np.int64),
+    return Objects(types=[t for t, v in zip(names, visible) if v], truncated=np.full(n, -1.0), occluded=np.full(n, -1, dtype=np.int64),
                    alpha=alpha_from_ry(boxes[:, 6], boxes[:, 0], boxes[:, 2]), box2d=box2d, boxes=boxes,
                    score=scores)
 
@@ -65,7 +70,9 @@ def to_objects(boxes: np.ndarray, scores: np.ndarray, P2, image_size, cls: str) 
 def predict_frame(model, frame) -> Objects:
     inp = make_input(frame, model.cfg)
     out = model.predict(inp)
-    return to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, model.cfg.classes[0])
+    labels = out.get("labels", np.zeros(len(out["boxes"]), np.int64))  # a single-class predict may omit them
+    names = [model.cfg.classes[k] for k in labels]
+    return to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size, names)
 
 
 def predict_dataset(model, ds: KittiDataset, progress: bool = True):
@@ -105,5 +112,15 @@ def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "aut
             write_labels(out / f"{fid}.txt", objects)
             n_det += len(objects)
     seconds = time.time() - t0
+    # what made these files: the evaluator finds the run through it (tlnet.provenance)
+    import json
+
+    from . import provenance
+    from .atomic import atomic_write_text
+
+    atomic_write_text(out / "inference.json", json.dumps({
+        "checkpoint": os.fspath(Path(checkpoint).resolve()), "data": os.fspath(Path(data_root).resolve()),
+        "split": split, "frames": len(ds), "detections": n_det, "seconds": round(seconds, 2),
+        "overrides": list(overrides), "provenance": provenance.collect(model.device, model.precision)}, indent=2) + "\n")
     return {"frames": len(ds), "detections": n_det, "seconds": seconds, "seconds_per_frame": seconds / max(len(ds), 1),
             "mode": cfg.model.mode}

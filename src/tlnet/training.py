@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from .atomic import atomic_write_text
-from . import distributed
+from . import distributed, provenance
 from .checkpoint import (
     check_resumable, checkpoint_config, load_checkpoint_file, load_weights, resolve_device, save_checkpoint,
 )
@@ -64,8 +64,11 @@ def stage_of(iteration: int, stage_iters) -> int:
     return len(stage_iters)
 
 
-def class_mean_size(ds: KittiDataset, cls: str) -> tuple:
-    """Mean (h, w, l) of objects of class ``cls`` over the labels of a split."""
+def class_mean_size(ds: KittiDataset, cls) -> tuple:
+    """Mean (h, w, l) of objects of class ``cls`` over the labels of a split; for a sequence
+    of classes their means one after the other (the flat ``model.anchor_size``)."""
+    if not isinstance(cls, str):
+        return tuple(v for c in cls for v in class_mean_size(ds, c))
     sizes = [ds.labels(fid).of_type(cls).boxes[:, 3:6] for fid in ds.ids]
     sizes = np.concatenate(sizes) if sizes else np.zeros((0, 3))
     if len(sizes) == 0:
@@ -245,6 +248,14 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     # from here on cfg is the run's configuration (the checkpoint's one on resume)
     ctx, device = distributed.setup(cfg.train.device)
     try:
+        if state is not None:
+            # the frame order is cut into steps of the global batch: another size would skip or repeat frames
+            extra = state.get("extra") or {}
+            was = (int(extra.get("world_size", 1)), int(extra.get("batch_size", 1)))
+            if was[0] * was[1] != ctx.world * cfg.train.batch_size:
+                raise TLNetError(f"the run was trained with {was[0]} process(es) x {was[1]} frame(s) per step; "
+                                 f"resume it with the same global batch (now {ctx.world} x {cfg.train.batch_size})",
+                                 last)
         return _train(cfg, ctx, device, data_root, split, out, state, val_split, progress, max_iterations,
                       bool(resume and resume_overrides))
     finally:
@@ -272,9 +283,7 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
     stereo = cfg.model.mode == "stereo"
     ds = KittiDataset(data_root, split, stereo=stereo)
     if state is None:
-        if len(cfg.model.classes) != 1:
-            raise TLNetError("only one class per model is supported (model.classes)")
-        cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes[0])
+        cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes)
         validate(cfg)  # the size comes from the labels: a degenerate set must not reach the checkpoints
         if main:
             atomic_write_text(out / "config.json", cfg.to_json())
@@ -316,6 +325,12 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
             for log in ("metrics.csv", "val.csv"):
                 _drop_rows_after(out / log, start)
     net = distributed.wrap(model, ctx)
+    # what produced this run (one entry per tlnet train call; a resumed run adds one)
+    record = {**provenance.collect(device, model.precision), "iterations_from": start, "iterations_to": start,
+              "wall_s": 0.0, "config": cfg.to_dict()}
+    clock = time.time()
+    if main:
+        provenance.append_run(out, record)
     names = set(cfg.model.classes)
     eligible = [i for i, fid in enumerate(ds.ids)
                 if not cfg.train.skip_empty or any(t in names for t in ds.labels(fid).types)]
@@ -407,7 +422,7 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
                                            **{k: f"{step_losses.get(k, 0.0):.5f}" for k in LOSS_NAMES},
                                            "precision": model.precision, "skipped_steps": skipped})
         if done % cfg.train.checkpoint_every == 0 or done == stop:
-            _checkpoint(last, model, optimizer, cfg, done, scaler, skipped, ctx, device)
+            _checkpoint(last, model, optimizer, cfg, done, scaler, skipped, ctx, device, record, clock)
         if val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < total and stage >= 3:
             if main:
                 val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
@@ -416,7 +431,7 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
     bar.close()
     seconds = time.time() - t0
     if stop == total:
-        _checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler, skipped, ctx, device)
+        _checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler, skipped, ctx, device, record, clock)
         if val_split and main:
             val_rows.append(_validate(model, cfg, data_root, val_split, out, total))
     distributed.barrier(ctx)
@@ -427,14 +442,17 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
 
 
 def _checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, scaler, skipped: int, ctx,
-                device) -> None:
-    """Rank 0 writes the checkpoint (with every rank's RNG state under torchrun); all ranks
-    take part in gathering those states."""
+                device, record: dict, clock: float) -> None:
+    """Rank 0 writes the checkpoint (with every rank's RNG state under torchrun, and the
+    run's provenance record, brought up to date) and RUN/provenance.json; all ranks take
+    part in gathering the RNG states."""
     rank_rng = distributed.gather_rng(ctx, device) if ctx.distributed else None
     if ctx.main:
+        record.update(iterations_to=int(iteration), wall_s=round(time.time() - clock, 1))
         save_checkpoint(path, model, optimizer, cfg, iteration, scaler=scaler, rank_rng=rank_rng,
                         extra={"precision": model.precision, "skipped_steps": skipped, "world_size": ctx.world,
-                               "batch_size": cfg.train.batch_size})
+                               "batch_size": cfg.train.batch_size}, provenance=record)
+        provenance.append_run(path.parent, record)
 
 
 def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: int) -> dict:
@@ -449,10 +467,12 @@ def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: i
         gts.append(ds.labels(fid))
         dets.append(objects)
     res = evaluate(gts, dets, classes=tuple(cfg.model.classes))
-    cls = cfg.model.classes[0]
     row = {"iteration": iteration, "frames": len(ids)}
-    for metric, thr in (("3d", "0.5"), ("bev", "0.5"), ("3d", "0.7"), ("loc", "1.0")):
-        row[f"{metric}@{thr}_moderate_R11"] = round(res[cls][metric][thr]["R11"]["moderate"], 2)
+    for k, cls in enumerate(cfg.model.classes):
+        prefix = "" if k == 0 else f"{cls}_"  # the first class keeps the single-class columns
+        for metric, thr in (("3d", "0.5"), ("bev", "0.5"), ("3d", "0.7"), ("loc", "1.0")):
+            if thr in res[cls][metric]:
+                row[f"{prefix}{metric}@{thr}_moderate_R11"] = round(res[cls][metric][thr]["R11"]["moderate"], 2)
     _log_row(out / "val.csv", row)
     return row
 

@@ -82,7 +82,7 @@ def run(args) -> int:
                           scores=objects.score[shown],
                           title=f"{name} ({cfg.model.mode} model {ckpt})")
     print(f"{cfg.model.mode} model {ckpt}: {len(objects)} detections -> {out / (name + '.txt')}, {out / (name + '.png')}")
-    for box, s in zip(objects.boxes, objects.score):
-        print(f"  {cfg.model.classes[0]} score {s:.2f}  x {box[0]:.1f} y {box[1]:.1f} z {box[2]:.1f} m  "
+    for name, box, s in zip(objects.types, objects.boxes, objects.score):
+        print(f"  {name} score {s:.2f}  x {box[0]:.1f} y {box[1]:.1f} z {box[2]:.1f} m  "
               f"h w l {box[3]:.2f} {box[4]:.2f} {box[5]:.2f}  ry {box[6]:.2f}")
     return 0

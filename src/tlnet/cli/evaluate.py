@@ -44,7 +44,9 @@ def register(sub) -> None:
     p.add_argument("--result-dir", required=True,
                    help="result folder (ID.txt, 16 fields, score last; or a folder with a data/ subfolder)")
     p.add_argument("--split", help="split file of frame ids (default: every label file in --label-dir)")
-    p.add_argument("--classes", default="Car", help="comma-separated classes: Car, Pedestrian, Cyclist (default: Car)")
+    p.add_argument("--classes", default="all",
+                   help="comma-separated classes: Car, Pedestrian, Cyclist (default: all: every one of them the "
+                        "labels hold; a table per class)")
     p.add_argument("--json", metavar="FILE", help="write the APs (percent) as JSON, written atomically")
     p.add_argument("--plots", metavar="DIR", help="write recall-precision curves (PNG) and the 41-point curves (CSV)")
     p.add_argument("--r40", action="store_true", help="print AP|R40 instead of AP|R11 (the JSON has both)")
@@ -63,7 +65,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..evaluation import evaluate_folders, format_table, write_json
 
-    classes = [c for c in args.classes.split(",") if c.strip()]
+    classes = None if args.classes.strip().lower() == "all" else [c for c in args.classes.split(",") if c.strip()]
     result, curves = evaluate_folders(
         args.label_dir, args.result_dir, split=args.split, classes=classes, strict=args.strict,
         iou_2d=args.iou_2d, iou_bev=args.iou_bev, iou_3d=args.iou_3d, loc_dist=args.loc_dist,
@@ -77,6 +79,11 @@ def run(args) -> int:
         print(f"tlnet eval: warning: AOS {meta['aos']}", file=sys.stderr)
     print(format_table(result, r40=args.r40))
     if args.json:
+        from ..provenance import collect, read_run
+
+        # what evaluated what: this evaluation's code and command, and the run behind the results
+        meta["provenance"] = collect()
+        meta["run"] = read_run(args.result_dir)
         write_json(args.json, result)
     if args.plots:
         from ..evaluation.plots import write_curve_csvs, write_curve_plots

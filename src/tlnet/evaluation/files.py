@@ -88,10 +88,20 @@ def load_folders(label_dir, result_dir, split=None):
     return ids, gt, dets, info
 
 
+def classes_in(gt) -> tuple:
+    """The evaluated classes (Car, Pedestrian, Cyclist, in that order) with at least one
+    ground truth in ``gt`` (a sequence of Objects); ("Car",) when none has any."""
+    from .kitti import CLASSES
+
+    present = {t for g in gt for t in g.types}
+    return tuple(c for c in CLASSES if c in present) or ("Car",)
+
+
 def evaluate_folders(label_dir, result_dir, split=None, classes=("Car",), strict: bool = False,
                      iou_2d=None, iou_bev=None, iou_3d=None, loc_dist=None, return_curves: bool = False):
     """Evaluate a result folder against a label folder (see :func:`tlnet.evaluation.evaluate`).
 
+    ``classes=None``: every class of Car, Pedestrian and Cyclist that the labels hold.
     A split frame without a result file counts as a frame with no detections; the
     ``meta`` entry reports how many (``missing_result_files``). ``strict=True`` makes
     that an error.
@@ -105,14 +115,16 @@ def evaluate_folders(label_dir, result_dir, split=None, classes=("Car",), strict
         first = Path(info["result_dir"]) / f"{info['missing'][0]}.txt"
         raise TLNetError(f"no result file for {len(info['missing'])} of {len(ids)} frames "
                          f"(first: {info['missing'][0]}); --strict forbids that", first)
+    if classes is None:
+        classes = classes_in(gt)
     result, curves = evaluate_with_curves(gt, dets, classes, iou_2d, iou_bev, iou_3d, loc_dist)
     meta = result["meta"]
     meta.update({
         "missing_result_files": len(info["missing"]),
         "missing_result_ids": info["missing"][:20],
         "extra_result_files": info["extra_result_files"],
-        "label_dir": os.fspath(label_dir),
-        "result_dir": info["result_dir"],
+        "label_dir": os.fspath(Path(label_dir).resolve()),
+        "result_dir": os.fspath(Path(info["result_dir"]).resolve()),
         "split": info["split"],
         "wall_time_s": round(time.perf_counter() - t0, 4),
     })

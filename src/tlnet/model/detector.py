@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torchvision.ops import roi_align
 
-from ..config import ModelConfig
+from ..config import ModelConfig, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray
 from . import precision as amp
 from .anchors import anchor_grid, centre_cells, encode_refine, encode_rpn, frame_anchors, objectness_targets, \
@@ -47,7 +47,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample
-from .postprocess import detections, nms_topk, proposals
+from .postprocess import class_rows, detections, nms_topk, proposals
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -73,7 +73,9 @@ class TLNet(nn.Module):
         for m in (self.objectness, self.bottleneck[0]):
             nn.init.xavier_uniform_(m.weight)
             nn.init.zeros_(m.bias)
-        self.grid = anchor_grid(cfg.anchor_stride, cfg.anchor_depth, cfg.anchor_lateral)
+        # one ground grid per class (Pedestrian and Cyclist may use a finer stride)
+        self.grids = [anchor_grid(class_stride(cfg, c), cfg.anchor_depth, cfg.anchor_lateral) for c in cfg.classes]
+        self.grid = self.grids[0]
         self.precision = "fp32"  # set_precision changes it; weights stay float32 whatever it is
         self.channels_last = False
         self.timer = None  # a tlnet.timing.PartTimer: time each part of a step (benchmarks)
@@ -198,8 +200,10 @@ class TLNet(nn.Module):
 
     def anchor_pool(self, inp: FrameInput) -> tuple:
         """The frame's anchor pool: ((A, 7) anchors, (A, 2) pool5 cells of their projected
-        centres, (A,) tie-break keys). It depends only on P2, the plane and the image size,
-        so the last few are kept (KITTI without plane files, or one camera, reuses them)."""
+        centres, (A,) tie-break keys, (A,) class index of each anchor into cfg.classes), the
+        classes' pools one after the other, each at its class-mean size and stride. It depends
+        only on P2, the plane and the image size, so the last few are kept (KITTI without
+        plane files, or one camera, reuses them)."""
         cfg = self.cfg
         key = (np.asarray(inp.P2, dtype=np.float64).tobytes(), np.asarray(inp.plane, dtype=np.float64).tobytes(),
                tuple(inp.image_size), tuple(cfg.anchor_size), cfg.anchor_min_depth)
@@ -207,34 +211,47 @@ class TLNet(nn.Module):
         if hit is not None:
             self._pools.move_to_end(key)
             return hit
-        pool, uv = frame_anchors(self.grid, cfg.anchor_size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth,
-                                 return_uv=True)
+        pools, uvs, labels = [], [], []
+        for k, (grid, size) in enumerate(zip(self.grids, class_sizes(cfg))):
+            pool, uv = frame_anchors(grid, size, inp.plane, inp.P2, inp.image_size, cfg.anchor_min_depth,
+                                     return_uv=True)
+            pools.append(pool)
+            uvs.append(uv)
+            labels.append(np.full(len(pool), k, np.int64))
+        pool, uv, label = (np.concatenate(a) for a in (pools, uvs, labels))
         cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL, uv=uv) if len(pool) else \
             np.zeros((0, 2), np.int64)
         # saturated probabilities (many exactly 1.0) are ordered by a fixed pseudo-random key
         tiebreak = np.random.default_rng(len(pool)).random(len(pool))
-        for a in (pool, cells, tiebreak):
+        for a in (pool, cells, tiebreak, label):
             a.flags.writeable = False  # shared by every later step of a frame with this key
-        self._pools[key] = hit = (pool, cells, tiebreak)
+        self._pools[key] = hit = (pool, cells, tiebreak, label)
         if len(self._pools) > self.POOL_CACHE:
             self._pools.popitem(last=False)
         return hit
 
-    def select_anchors(self, prob: np.ndarray, inp: FrameInput) -> np.ndarray:
-        """Anchors of the frame whose projected-centre cell has objectness >= threshold."""
+    def select_anchors(self, prob: np.ndarray, inp: FrameInput, with_classes: bool = False):
+        """Anchors of the frame whose projected-centre cell has objectness >= threshold, at
+        most ``max_anchors`` of each class: (A, 7), and with ``with_classes`` also (A,) the
+        class index of each."""
         cfg = self.cfg
-        pool, cells, tiebreak = self.anchor_pool(inp)
+        pool, cells, tiebreak, label = self.anchor_pool(inp)
         if len(pool) == 0:
-            return pool
+            return (pool, label) if with_classes else pool
         p = prob[cells[:, 0], cells[:, 1]]
         keep = p >= cfg.objectness_threshold
         if not keep.any():
             keep = p >= cfg.objectness_fallback
         idx = np.flatnonzero(keep)
-        if len(idx) > cfg.max_anchors:
-            # most probable first, ties by the fixed key: the cap never favours near or yaw-0 anchors
-            idx = idx[np.lexsort((tiebreak[idx], -p[idx]))[: cfg.max_anchors]]
-        return pool[np.sort(idx)]
+        chosen = []
+        for k in range(len(cfg.classes)):
+            own = idx[label[idx] == k] if len(cfg.classes) > 1 else idx
+            if len(own) > cfg.max_anchors:
+                # most probable first, ties by the fixed key: the cap never favours near or yaw-0 anchors
+                own = own[np.lexsort((tiebreak[own], -p[own]))[: cfg.max_anchors]]
+            chosen.append(own)
+        idx = np.sort(np.concatenate(chosen))
+        return (pool[idx], label[idx]) if with_classes else pool[idx]
 
     def objectness_loss(self, logits: torch.Tensor, inp: FrameInput, gt: Targets | None = None) -> torch.Tensor:
         """Objectness loss of one frame: logits (2, h, w) or (1, 2, h, w); ground truth from
@@ -271,8 +288,9 @@ class TLNet(nn.Module):
 
     @torch.no_grad()
     def predict(self, inp: FrameInput) -> dict:
-        """Detections of one frame: dict of boxes (N, 7), scores (N,), and the stage outputs
-        (objectness probabilities, number of anchors, proposals)."""
+        """Detections of one frame: dict of boxes (N, 7), scores (N,), labels (N,) (class
+        indices into cfg.classes), and the stage outputs (objectness probabilities, number of
+        anchors, proposals)."""
         return self.detect([inp])[0]
 
     # ------------------------------------------------------------------ training
@@ -301,20 +319,22 @@ class TLNet(nn.Module):
         own views of the batch's maps (one split of them: each frame's RoIAlign backward then
         writes a gradient the size of its own maps, not of the whole batch's)."""
         cfg = self.cfg
-        rng, gt = tgt.rng, tgt.boxes
+        rng, gt, gt_labels = tgt.rng, tgt.boxes, tgt.labels
         with self._part("objectness loss"):
             losses = {"objectness": self.objectness_loss(obj_logits, inp, tgt)}
         if stage < 2:
             return losses
         with self._part("anchors + RPN targets"):
             prob = torch.softmax(obj_logits.detach(), 0)[1].cpu().numpy()
-            anchors = self.select_anchors(prob, inp)
+            anchors, anchor_labels = self.select_anchors(prob, inp, with_classes=True)
             if len(anchors) == 0:
                 losses.update(rpn_cls=zero, rpn_reg=zero)
                 if stage >= 3:
                     losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
                 return losses
-            pos, neg, best = match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True)
+            # an anchor learns the objects of its own class (its size is that class's mean)
+            pos, neg, best = match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
+                                   box_labels=anchor_labels, gt_labels=gt_labels)
             pos_idx, neg_idx = sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # every anchor is projected once; the sampled ones and (stage 3) all of them are cropped
@@ -344,9 +364,10 @@ class TLNet(nn.Module):
                 logits, deltas = self.run_head(self.rpn, self.roi_features(rpn_map.detach(), None, inp, "rpn", rois))
             self.rpn.train(rpn_mode)
         with self._part("proposals + refinement targets"):
-            props, _ = proposals(anchors, logits, deltas, cfg)
+            props, _, _ = proposals(anchors, logits, deltas, cfg, anchor_labels)
             if cfg.add_gt_proposals and len(gt):
                 props = np.concatenate([props, gt], axis=0)
+            # any proposal may match any class: the refinement tells which it is
             pos, neg, best = match(props, gt, cfg.refine_pos_iou, cfg.refine_neg_iou)
             pos_idx, neg_idx = sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
@@ -364,16 +385,19 @@ class TLNet(nn.Module):
         with self._part("refinement head + loss"):
             cls, box, ori = self.run_head(self.refine, x)
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
-            labels[: len(pos_idx)] = 1  # single class: index 1 = cfg.classes[0]
+            # label k + 1 = cfg.classes[k]; 0 background
+            labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
             losses["refine_cls"] = balanced_ce(cls[: len(sel)], labels)
             if len(reg_boxes):
                 t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation)).float()
                 t = t.to(self.device)
-                # rows of x: the sampled positives first, the slid copies last
+                # rows of x: the sampled positives first, the slid copies last; each row trains
+                # the deltas of its ground truth's class
                 rows = torch.from_numpy(np.concatenate([np.arange(len(pos_idx)), len(sel) + np.arange(len(jitter))]))
                 rows = rows.to(self.device)
-                losses["refine_box"] = REFINE_BOX_WEIGHT * smooth_l1(box[rows], t[:, :6])
-                losses["refine_ori"] = REFINE_ORI_WEIGHT * smooth_l1(ori[rows], t[:, 6:])
+                row_cls = gt_labels[reg_gt]
+                losses["refine_box"] = REFINE_BOX_WEIGHT * smooth_l1(class_rows(box[rows], row_cls, 6), t[:, :6])
+                losses["refine_ori"] = REFINE_ORI_WEIGHT * smooth_l1(class_rows(ori[rows], row_cls, 2), t[:, 6:])
             else:
                 losses.update(refine_box=zero, refine_ori=zero)
         return losses
@@ -407,9 +431,9 @@ class TLNet(nn.Module):
         cfg = self.cfg
         with self._part("objectness + anchor filter"):
             prob = torch.softmax(obj_logits, 0)[1].cpu().numpy()
-            anchors = self.select_anchors(prob, inp)
-        empty = {"boxes": np.zeros((0, 7)), "scores": np.zeros(0), "objectness": prob, "num_anchors": len(anchors),
-                 "proposals": np.zeros((0, 7))}
+            anchors, anchor_labels = self.select_anchors(prob, inp, with_classes=True)
+        empty = {"boxes": np.zeros((0, 7)), "scores": np.zeros(0), "labels": np.zeros(0, np.int64),
+                 "objectness": prob, "num_anchors": len(anchors), "proposals": np.zeros((0, 7))}
         if len(anchors) == 0:
             return empty
         with self._part("RPN RoIAlign (+ fusion)"):
@@ -417,13 +441,13 @@ class TLNet(nn.Module):
         with self._part("RPN head"):
             logits, deltas = self.run_head(self.rpn, x)
         with self._part("RPN decoding + NMS + top K"):
-            props, _ = proposals(anchors, logits, deltas, cfg)
+            props, _, _ = proposals(anchors, logits, deltas, cfg, anchor_labels)
         if len(props) == 0:
             return empty
         with self._part("refinement RoIAlign (+ fusion)"):
             x = self.roi_features(ref_map, props, inp, "refine")
         with self._part("refinement head + decoding + NMS"):
             cls, box, ori = self.run_head(self.refine, x)
-            boxes, scores = detections(props, cls, box, ori, cfg)
-        return {"boxes": boxes, "scores": scores, "objectness": prob, "num_anchors": len(anchors),
+            boxes, scores, labels = detections(props, cls, box, ori, cfg)
+        return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
                 "proposals": props}

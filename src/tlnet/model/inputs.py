@@ -26,7 +26,8 @@ class FrameInput:
     images: (1, 3, H_in, W_in) left, or (2, 3, H_in, W_in) left+right, mean-subtracted.
     P2, P3: (3, 4) projections in original-image pixels (P3 None in mono).
     image_size: (width, height) of the original left image.
-    plane: (4,) ground plane. gt_boxes: (G, 7) boxes of the detected classes; gt_box2d: (G, 4)
+    plane: (4,) ground plane. gt_boxes: (G, 7) boxes of the detected classes; gt_box2d: (G, 4);
+    gt_labels: (G,) index of each box's class in ``cfg.classes`` (None: all the first class)
     (what the loader read; training turns them into :class:`Targets`).
     """
 
@@ -39,6 +40,7 @@ class FrameInput:
     gt_box2d: np.ndarray
     frame_id: str = ""
     flipped: bool = False
+    gt_labels: np.ndarray | None = None
 
     def flip(self) -> FrameInput:
         """The horizontally mirrored frame (training augmentation).
@@ -59,7 +61,7 @@ class FrameInput:
             images = self.images.flip(-1)[[1, 0]]
             box2d = project_box3d_to_2d(boxes, P2, self.image_size)[0] if len(boxes) else self.gt_box2d.copy()
         return FrameInput(images, P2, P3, self.image_size, mirror_plane(self.plane), boxes, box2d, self.frame_id,
-                          not self.flipped)
+                          not self.flipped, self.gt_labels)
 
 
 @dataclass
@@ -67,7 +69,7 @@ class Targets:
     """What the losses of one frame need besides its FrameInput.
 
     boxes: (G, 7) ground-truth 3D boxes, box2d: (G, 4) their 2D boxes (original pixels);
-    rng: the generator of this frame's random draws (anchor and proposal sampling, depth
+    labels: (G,) their class indices into ``cfg.classes``; rng: the generator of this frame's random draws (anchor and proposal sampling, depth
     jitter), keyed by the frame's place in the step's global batch so that the draws do not
     depend on how the batch is split over processes.
     """
@@ -75,10 +77,15 @@ class Targets:
     boxes: np.ndarray
     box2d: np.ndarray
     rng: np.random.Generator
+    labels: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.labels is None:
+            self.labels = np.zeros(len(self.boxes), np.int64)
 
     @classmethod
     def of(cls, inp: FrameInput, rng: np.random.Generator) -> Targets:
-        return cls(inp.gt_boxes, inp.gt_box2d, rng)
+        return cls(inp.gt_boxes, inp.gt_box2d, rng, inp.gt_labels)
 
 
 def preprocess(image: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
@@ -96,8 +103,9 @@ def make_input(frame, cfg: ModelConfig) -> FrameInput:
     if cfg.mode == "stereo":
         imgs.append(preprocess(frame.right, cfg))
     gt = frame.labels.of_type(*cfg.classes)
+    labels = np.array([list(cfg.classes).index(t) for t in gt.types], dtype=np.int64)
     return FrameInput(torch.stack(imgs), frame.P2, frame.P3 if cfg.mode == "stereo" else None, frame.image_size,
-                      frame.plane, gt.boxes, gt.box2d, frame.frame_id)
+                      frame.plane, gt.boxes, gt.box2d, frame.frame_id, gt_labels=labels)
 
 
 def stack_images(frames: list) -> torch.Tensor:

@@ -13,18 +13,24 @@ import numpy as np
 from .anchors import iou_bev_axis_aligned, to_axis_aligned
 
 
-def match(boxes: np.ndarray, gt: np.ndarray, pos_iou: float, neg_iou: float, keep_best: bool = False) -> tuple:
+def match(boxes: np.ndarray, gt: np.ndarray, pos_iou: float, neg_iou: float, keep_best: bool = False,
+          box_labels=None, gt_labels=None) -> tuple:
     """Assign (N, 7) boxes to (G, 7) ground truths by axis-aligned BEV IoU.
 
     Returns (pos (N,) bool, neg (N,) bool, best (N,) index of each box's best ground truth).
     pos: IoU >= pos_iou; neg: IoU < neg_iou and not positive; boxes in between are neither.
     ``keep_best`` (the RPN): each ground truth's best-overlapping box is positive too, so
     far or off-grid objects still train. Without ground truth every box is negative.
+    ``box_labels`` (N,) and ``gt_labels`` (G,) class indices (the RPN's anchors): a box only
+    matches ground truth of its own class; without them every pair may match (the
+    refinement, which learns the class of what it sees).
     """
     n = len(boxes)
     if len(gt) == 0 or n == 0:
         return np.zeros(n, bool), np.ones(n, bool), np.zeros(n, np.int64)
     iou = iou_bev_axis_aligned(to_axis_aligned(boxes), to_axis_aligned(gt))
+    if box_labels is not None and gt_labels is not None:
+        iou = np.where(np.asarray(box_labels)[:, None] == np.asarray(gt_labels)[None, :], iou, 0.0)
     best = iou.argmax(axis=1)
     max_iou = iou[np.arange(n), best]
     pos = max_iou >= pos_iou

@@ -36,9 +36,24 @@ def nms_topk(boxes: torch.Tensor, scores: torch.Tensor, iou: float, k: int) -> t
         n = min(2 * n, len(order))
 
 
-def proposals(anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor, cfg: ModelConfig) -> tuple:
-    """Decode RPN outputs of (A, 7) anchors, BEV NMS, top K. Returns ((K, 7) boxes, (K,) scores)."""
+def proposals(anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor, cfg: ModelConfig,
+              labels: np.ndarray | None = None) -> tuple:
+    """Decode RPN outputs of (A, 7) anchors, BEV NMS, top K, per class when ``labels`` (A,)
+    gives the anchors' classes (K per class: a pedestrian's proposal inside a car's is not
+    suppressed by it). Returns ((K, 7) boxes, (K,) scores, (K,) class indices)."""
     scores = torch.softmax(logits.detach().float(), dim=1)[:, 1].cpu()
+    if labels is None or len(np.unique(labels)) <= 1:
+        boxes, kept = _proposals_of(anchors, scores, deltas, cfg)
+        return boxes, kept, np.full(len(boxes), 0 if labels is None or not len(labels) else labels[0], np.int64)
+    out = []
+    for k in np.unique(labels):
+        rows = np.flatnonzero(labels == k)
+        boxes, kept = _proposals_of(anchors[rows], scores[rows], deltas[torch.from_numpy(rows).to(deltas.device)], cfg)
+        out.append((boxes, kept, np.full(len(boxes), k, np.int64)))
+    return tuple(np.concatenate(parts) for parts in zip(*out))
+
+
+def _proposals_of(anchors: np.ndarray, scores: torch.Tensor, deltas: torch.Tensor, cfg: ModelConfig) -> tuple:
     # NMS is quadratic: run it on the best rpn_pre_nms boxes only (as Faster R-CNN); decoding
     # is row by row, so only those rows are decoded
     pre = torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms].numpy()
@@ -48,13 +63,34 @@ def proposals(anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor, c
     return from_axis_aligned(aa[keep]), scores.numpy()[pre[keep]]
 
 
+def class_rows(x: torch.Tensor, labels, width: int) -> torch.Tensor:
+    """Per-class outputs (N, C * width) -> (N, width), row i's block of class labels[i]."""
+    if x.shape[1] == width:
+        return x
+    idx = torch.as_tensor(np.asarray(labels), dtype=torch.long, device=x.device)
+    return x.view(len(x), -1, width)[torch.arange(len(x), device=x.device), idx]
+
+
 def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor, cfg: ModelConfig) -> tuple:
-    """Refinement outputs of (K, 7) proposals -> ((N, 7) boxes, (N,) float64 scores) after
-    decoding, BEV NMS, top ``final_topk`` and ``score_threshold``."""
-    scores = torch.softmax(cls, 1)[:, 1].cpu()
-    deltas = torch.cat([box, ori], 1).double().cpu().numpy()
-    boxes = decode_refine(props, deltas, cfg.orientation)
-    keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
-                    cfg.final_topk).numpy()
-    keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
-    return boxes[keep], scores.numpy()[keep].astype(np.float64)
+    """Refinement outputs of (K, 7) proposals -> ((N, 7) boxes, (N,) float64 scores, (N,)
+    class indices): for each class, its score, its box deltas, BEV NMS, top ``final_topk``
+    and ``score_threshold``; the classes' detections are then ordered by score."""
+    probs = torch.softmax(cls, 1).cpu()
+    n_cls = probs.shape[1] - 1
+    out_boxes, out_scores, out_labels = [], [], []
+    for k in range(n_cls):
+        scores = probs[:, 1 + k].contiguous()
+        rows = np.full(len(props), k)
+        deltas = torch.cat([class_rows(box, rows, 6), class_rows(ori, rows, 2)], 1).double().cpu().numpy()
+        boxes = decode_refine(props, deltas, cfg.orientation)
+        keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
+                        cfg.final_topk).numpy()
+        keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
+        out_boxes.append(boxes[keep])
+        out_scores.append(scores.numpy()[keep].astype(np.float64))
+        out_labels.append(np.full(len(keep), k, np.int64))
+    boxes, scores, labels = (np.concatenate(a) for a in (out_boxes, out_scores, out_labels))
+    if n_cls > 1:
+        order = np.argsort(-scores, kind="stable")
+        boxes, scores, labels = boxes[order], scores[order], labels[order]
+    return boxes, scores, labels

@@ -1,0 +1,203 @@
+"""Car, Pedestrian and Cyclist in one model (issue 18): config, per-class anchors and
+strides, class-aware RPN matching, per-class refinement outputs and NMS, result files
+with class names, and `tlnet eval` of every class the labels hold."""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from tlnet.cli import main as cli_main
+from tlnet.config import KITTI_MEAN_SIZES, class_sizes, class_stride, make_config
+from tlnet.data.dataset import KittiDataset
+from tlnet.data.kitti import Objects, read_labels, write_labels
+from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
+from tlnet.inference import predict_frame
+from tlnet.model.detector import TLNet, make_input
+from tlnet.model.matching import match
+from tlnet.model.postprocess import class_rows, detections
+from tlnet.training import train
+
+from conftest import CARS, SCENE_H, SCENE_W, write_two_car_scene
+
+THREE = "model.classes=Car,Pedestrian,Cyclist"
+PED = np.array([1.0, 1.65, 10.0, 1.76, 0.66, 0.84, 0.0])
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The two-car scene with a pedestrian and a cyclist added to every frame's labels."""
+    root = write_two_car_scene(tmp_path_factory.mktemp("scene3"))
+    from conftest import P2_KITTI
+
+    cyc = np.array([-5.0, 1.65, 12.0, 1.74, 0.6, 1.76, 1.2])
+    boxes = np.concatenate([CARS, PED[None], cyc[None]])
+    b2d, trunc = project_box3d_to_2d(boxes, P2_KITTI, (SCENE_W, SCENE_H))
+    for fid in ("000000", "000001"):
+        write_labels(root / "training" / "label_2" / f"{fid}.txt", Objects(
+            types=["Car", "Car", "Pedestrian", "Cyclist"], truncated=trunc, occluded=np.zeros(4, np.int64),
+            alpha=alpha_from_ry(boxes[:, 6], boxes[:, 0], boxes[:, 2]), box2d=b2d, boxes=boxes))
+    return root
+
+
+def test_three_classes_get_their_own_sizes_and_strides():
+    cfg = make_config("cpu", [THREE], mode="stereo")
+    m = cfg.model
+    assert class_sizes(m) == [KITTI_MEAN_SIZES[c] for c in ("Car", "Pedestrian", "Cyclist")]
+    assert [class_stride(m, c) for c in m.classes] == [0.5, 0.25, 0.25]
+    # the paper preset: one stride for every class (0 = anchor_stride)
+    paper = make_config("paper", [THREE]).model
+    assert [class_stride(paper, c) for c in paper.classes] == [0.25, 0.25, 0.25]
+    assert make_config("paper").model.classes == ("Car",)  # the paper's preset stays Car-only
+
+
+def test_the_anchor_pool_holds_each_class_at_its_size_and_stride(scene):
+    cfg = make_config("tiny", [THREE, "model.anchor_stride=1.0", "model.anchor_stride_small=0.5"], mode="stereo")
+    model = TLNet(cfg.model)
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
+    pool, cells, _, label = model.anchor_pool(inp)
+    assert set(np.unique(label)) == {0, 1, 2}
+    for k, size in enumerate(class_sizes(cfg.model)):
+        own = pool[label == k]
+        np.testing.assert_allclose(own[:, 3:6], np.broadcast_to(size, own[:, 3:6].shape))
+        spacing = np.diff(np.unique(np.round(own[:, 0], 6))).min()
+        assert spacing == pytest.approx(1.0 if k == 0 else 0.5)
+    # half the stride: about four times the anchors over the same ground
+    assert 3.0 < (label == 1).sum() / (label == 0).sum() < 5.0
+    # every anchor passes a zero threshold; each class is capped on its own
+    model.cfg.objectness_threshold = 0.0
+    model.cfg.max_anchors = 50
+    anchors, kept = model.select_anchors(np.ones((2, 6)), inp, with_classes=True)
+    assert [int((kept == k).sum()) for k in range(3)] == [50, 50, 50]
+    assert len(model.select_anchors(np.ones((2, 6)), inp)) == 150
+
+
+def test_an_anchor_matches_ground_truth_of_its_own_class_only():
+    car = np.array([0.0, 1.65, 10.0, 1.5, 1.6, 3.9, 0.0])
+    gt = np.stack([car, PED])  # the pedestrian's footprint lies inside the car's
+    # by hand: BEV IoU(car, pedestrian) = (0.84 * 0.66) / (3.9 * 1.6)
+    small = 0.84 * 0.66 / (3.9 * 1.6)
+    assert small == pytest.approx(0.0888, abs=1e-4)
+    boxes = np.stack([car, PED])
+    pos, neg, best = match(boxes, gt, 0.5, 0.3, box_labels=np.array([0, 1]), gt_labels=np.array([0, 1]))
+    assert pos.tolist() == [True, True] and best.tolist() == [0, 1]
+    # labels swapped: each box may only match the other class's ground truth, which it
+    # overlaps by 0.089 < 0.3: both negative, although each sits exactly on an object
+    pos, neg, best = match(boxes, gt, 0.5, 0.3, box_labels=np.array([1, 0]), gt_labels=np.array([0, 1]))
+    assert pos.tolist() == [False, False] and neg.tolist() == [True, True]
+    assert best.tolist() == [1, 0]
+    # keep_best: each ground truth keeps its best box *of its class* (IoU 0.089 > 0)
+    pos, _, _ = match(boxes, gt, 0.5, 0.3, keep_best=True, box_labels=np.array([1, 0]), gt_labels=np.array([0, 1]))
+    assert pos.tolist() == [True, True]
+    # without labels (the refinement) both boxes match the car (IoU 1 and 0.089 -> the car is best for box 0)
+    pos, neg, best = match(boxes, gt, 0.5, 0.3)
+    assert pos.tolist() == [True, True] and best.tolist() == [0, 1]
+
+
+def test_class_rows_take_each_rows_block():
+    x = torch.arange(2 * 3 * 6, dtype=torch.float32).view(2, 18)
+    out = class_rows(x, [2, 0], 6)
+    assert out.tolist() == [list(range(12, 18)), list(range(18, 24))]
+    assert class_rows(x[:, :6], [0, 0], 6) is not None and class_rows(x[:, :6], [0, 0], 6).shape == (2, 6)
+
+
+def test_detections_use_each_class_score_and_deltas_and_suppress_within_a_class():
+    cfg = make_config("tiny", [THREE]).model
+    cfg.score_threshold = 0.05
+    props = np.array([[0.0, 1.65, 10.0, 1.5, 1.6, 3.9, 0.0], [0.0, 1.65, 10.2, 1.5, 1.6, 3.9, 0.0],
+                      [5.0, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0]])
+    # proposal 0 and 1 overlap (same place); 0 is a sure car, 1 a likely pedestrian, 2 a cyclist
+    logits = torch.log(torch.tensor([[0.05, 0.9, 0.03, 0.02], [0.1, 0.3, 0.6, 0.0 + 1e-6],
+                                     [0.1, 0.0 + 1e-6, 0.1, 0.8]]))
+    box = torch.zeros(3, 18)
+    box[2, 12] = 0.5  # the cyclist block of proposal 2: x += 0.5 * its extent along x
+    ori = torch.zeros(3, 6)
+    ori[:, 0::2] = 1.0  # cos = 1 for every class: alpha = 0
+    boxes, scores, labels = detections(props, logits, box, ori, cfg)
+    top = {(int(lab), round(float(s), 2)) for lab, s in zip(labels, scores)}
+    assert (0, 0.9) in top and (1, 0.6) in top and (2, 0.8) in top  # different classes never suppress each other
+    assert list(scores) == sorted(scores, reverse=True)
+    cyc = boxes[(labels == 2) & (np.round(scores, 2) == 0.8)][0]
+    # the cyclist's own deltas, scaled by its extent along x (yaw 0: the length, 0.8 m)
+    assert cyc[0] == pytest.approx(5.0 + 0.5 * 0.8)
+    # the car proposal 1 (score 0.3) lies on car proposal 0 (0.9): suppressed within Car
+    assert not any((lab == 0) and abs(s - 0.3) < 1e-3 for lab, s in zip(labels, scores))
+
+
+def test_a_three_class_model_trains_and_writes_class_names(scene, tmp_path):
+    out = tmp_path / "run"
+    res = train(make_config("tiny", [THREE, "train.stage_iters=2,2,3,1"], mode="stereo"), scene, "train", out,
+                progress=False)
+    assert np.isfinite(list(res["losses"].values())).all()
+    saved = json.loads((out / "config.json").read_text())["model"]
+    # sizes measured from the labels, in class order
+    np.testing.assert_allclose(saved["anchor_size"], [1.5, 1.65, 4.0, 1.76, 0.66, 0.84, 1.74, 0.6, 1.76])
+    from tlnet.inference import load_model
+
+    model, cfg = load_model(out / "final.pt", "cpu", ["model.score_threshold=0.0"])
+    assert model.refine.cls.out_features == 4 and model.refine.box.out_features == 18
+    frame = KittiDataset(scene, "train", stereo=True)[0]
+    out_d = model.predict(make_input(frame, cfg.model))
+    assert set(np.unique(out_d["labels"])) <= {0, 1, 2} and len(out_d["labels"]) == len(out_d["boxes"])
+    objects = predict_frame(model, frame)
+    assert set(objects.types) <= {"Car", "Pedestrian", "Cyclist"} and len(set(objects.types)) >= 2
+    write_labels(tmp_path / "res" / "000000.txt", objects)
+    back = read_labels(tmp_path / "res" / "000000.txt", require_score=True)
+    assert back.types == objects.types
+
+
+def test_the_refinement_learns_the_class_of_each_box(scene):
+    """Repeated steps on one frame: the refinement's class scores of the ground-truth boxes
+    move to their own classes."""
+    cfg = make_config("tiny", [THREE, "model.dropout=0"], mode="stereo")
+    torch.manual_seed(0)
+    model = TLNet(cfg.model).train()
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+
+    def class_probs():
+        with torch.no_grad():
+            _, feat, _ = model.features(inp)
+            cls, _, _ = model.run_head(model.refine, model.roi_features(feat, inp.gt_boxes, inp, "refine"))
+        return torch.softmax(cls, 1)[:, 1:]  # (G, 3): Car, Pedestrian, Cyclist
+
+    own = torch.from_numpy(inp.gt_labels)
+    assert own.tolist() == [0, 0, 1, 2]
+    before = class_probs()
+    for it in range(60):
+        loss = sum(model.forward_train(inp, 3, np.random.default_rng(it)).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = class_probs()
+    rows = torch.arange(len(own))
+    assert after.argmax(1).tolist() == own.tolist(), after  # each box scored highest as its own class
+    assert float(after[rows, own].mean()) > float(before[rows, own].mean()) + 0.1
+
+
+def test_eval_scores_every_class_the_labels_hold(scene, tmp_path, capsys):
+    labels = scene / "training" / "label_2"
+    res = tmp_path / "res"
+    shutil.copytree(labels, res)  # perfect "results" (scores added below)
+    for p in res.iterdir():
+        o = read_labels(p)
+        o.score = np.linspace(0.9, 0.5, len(o))
+        write_labels(p, o)
+    out = tmp_path / "eval.json"
+    assert cli_main(["eval", "--label-dir", str(labels), "--result-dir", str(res), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    data = json.loads(out.read_text())
+    assert set(data) == {"Car", "Pedestrian", "Cyclist", "meta"}
+    for cls in ("Car", "Pedestrian", "Cyclist"):
+        assert printed.count(f"{cls}  AP|R11") == 1
+    # KITTI's thresholds: Car at 0.7 (and the paper's 0.5, 0.3), the others at 0.5 (and 0.25)
+    assert set(data["Car"]["3d"]) == {"0.7", "0.5", "0.3"} and set(data["Pedestrian"]["3d"]) == {"0.5", "0.25"}
+    assert set(data["Cyclist"]["bbox"]) == {"0.5"}
+    # --classes still narrows it
+    assert cli_main(["eval", "--label-dir", str(labels), "--result-dir", str(res), "--json", str(out),
+                     "--classes", "Car"]) == 0
+    assert set(json.loads(out.read_text())) == {"Car", "meta"}
+    assert math.isfinite(data["Pedestrian"]["bev"]["0.5"]["R40"]["moderate"])
