@@ -96,7 +96,7 @@ def provenance_table(runs: dict) -> str:
              "command |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, (entries, _meta) in runs.items():
         if not entries:
-            lines.append(f"| {name} | no provenance.json (trained before it existed) | | | | | | | | |")
+            lines.append(f"| {name} | no provenance.json in the run folder | | | | | | | | |")
             continue
         for k, e in enumerate(entries):
             label = name if k == 0 else f"{name} (resumed)"
