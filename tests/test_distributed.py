@@ -256,3 +256,45 @@ def test_resuming_with_another_global_batch_is_refused(scene, tmp_path):
               resume_overrides=["train.batch_size=2"])
     assert "\n" not in str(err.value)
     assert ((out / "last.pt").read_bytes(), (out / "config.json").read_text()) == before  # nothing written
+
+
+def test_a_ddp_run_killed_after_a_checkpoint_resumes_exactly(scene, tmp_path):
+    """A real SIGKILL of torchrun and both ranks once the first checkpoint exists, then
+    --resume: the end is the uninterrupted run's, and every step is logged once."""
+    import signal
+    import time
+
+    sets = ["--set", "train.threads=1", "--set", "train.flip=0.5", "--set", "train.stage_iters=10,10,10,10",
+            "--set", "train.checkpoint_every=5"]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    tlnet_train(scene, whole, *sets, procs=2)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "tlnet",
+           "train", "--data", str(scene), "--out", str(killed), "--preset", "tiny", "--mode", "stereo",
+           "--no-progress", *sets]
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while not (killed / "last.pt").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+    assert (killed / "last.pt").exists() and not (killed / "final.pt").exists(), "the run ended before the kill"
+    stopped_at = torch.load(killed / "last.pt", weights_only=True)["iteration"]
+    assert stopped_at % 5 == 0 and 5 <= stopped_at < 40
+    tlnet_train(scene, killed, "--resume", procs=2)
+    diff = relative_differences(weights(killed / "final.pt"), weights(whole / "final.pt"))
+    assert max(diff.values()) < 1e-6, (stopped_at, sorted(diff.items(), key=lambda kv: -kv[1])[:3])
+    logged = [r["iteration"] for r in csv.DictReader(open(killed / "metrics.csv"))]
+    assert logged == [str(i) for i in range(1, 41)]
+
+
+def test_two_processes_of_two_frames_end_where_one_process_of_four_does(scene, tmp_path):
+    # two frames per rank: each rank's backbone runs a batch of 4 images (per-frame BatchNorm,
+    # tiny has it) and takes places r and r + 2 of every global batch of 4
+    tlnet_train(scene, tmp_path / "one_x4", *EXACT, "--set", "train.batch_size=4")
+    tlnet_train(scene, tmp_path / "two_x2", *EXACT, "--set", "train.batch_size=2", procs=2)
+    assert make_config("tiny").model.batchnorm
+    diff = relative_differences(weights(tmp_path / "two_x2" / "final.pt"), weights(tmp_path / "one_x4" / "final.pt"))
+    assert max(diff.values()) < 1e-4, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
