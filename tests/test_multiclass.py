@@ -201,3 +201,16 @@ def test_eval_scores_every_class_the_labels_hold(scene, tmp_path, capsys):
                      "--classes", "Car"]) == 0
     assert set(json.loads(out.read_text())) == {"Car", "meta"}
     assert math.isfinite(data["Pedestrian"]["bev"]["0.5"]["R40"]["moderate"])
+
+
+def test_no_proposals_give_no_detections_of_any_class():
+    cfg = make_config("tiny", [THREE]).model
+    assert class_rows(torch.zeros(0, 18), np.zeros(0, np.int64), 6).shape == (0, 6)
+    boxes, scores, labels = detections(np.zeros((0, 7)), torch.zeros(0, 4), torch.zeros(0, 18), torch.zeros(0, 6), cfg)
+    assert boxes.shape == (0, 7) and len(scores) == 0 and len(labels) == 0
+
+
+def test_a_single_other_class_starts_from_its_kitti_size():
+    assert make_config("cpu", ["model.classes=Pedestrian"]).model.anchor_size == KITTI_MEAN_SIZES["Pedestrian"]
+    assert make_config("cpu", ["model.classes=Pedestrian", "model.anchor_size=1.7,0.6,0.8"]).model.anchor_size == \
+        (1.7, 0.6, 0.8)

@@ -108,11 +108,16 @@ def test_infer_and_eval_record_the_run_they_come_from(runs, scene, tmp_path, cap
 def test_an_unreadable_provenance_file_is_kept_aside(tmp_path):
     (tmp_path / "provenance.json").write_text("{ torn")
     provenance.append_run(tmp_path, {"id": "x", "threads": 1})
-    assert (tmp_path / "provenance.unreadable.json").read_text() == "{ torn"
+    kept = list(tmp_path.glob("provenance.unreadable-*.json"))
+    assert len(kept) == 1 and kept[0].read_text() == "{ torn"
     assert json.loads((tmp_path / "provenance.json").read_text())["runs"] == [{"id": "x", "threads": 1}]
     provenance.append_run(tmp_path, {"id": "x", "threads": 2})  # the same call brought up to date: replaced
     provenance.append_run(tmp_path, {"id": "y", "threads": 1})
     assert [r["threads"] for r in json.loads((tmp_path / "provenance.json").read_text())["runs"]] == [2, 1]
+    # a second unreadable file is kept beside the first, not over it
+    (tmp_path / "provenance.json").write_text('{"runs": [1, 2]}')
+    provenance.append_run(tmp_path, {"id": "z"})
+    assert len(list(tmp_path.glob("provenance.unreadable-*.json"))) == 2
 
 
 def test_command_line_reads_as_typed():

@@ -73,3 +73,18 @@ def test_cli_report_prints_and_writes(tmp_path, capsys):
     assert "AP_3D IoU=0.7" in printed and "| stereo |" in printed
     assert out.read_text().strip() == printed.strip()
     assert cli_main(["report", str(tmp_path / "nowhere")]) == 2
+
+
+def test_runs_without_car_results_leave_the_car_tables_out(tmp_path):
+    run = tmp_path / "peds"
+    run.mkdir()
+    def ped(score=None):
+        o = objects(CAR, score)
+        o.types = ["Pedestrian"]
+        return o
+
+    res = evaluate([ped()] * 45, [ped(np.array([0.9 - 0.001 * k])) for k in range(45)], classes=("Pedestrian",))
+    (run / "eval.json").write_text(json.dumps(res))
+    text = build_report([run])
+    assert "(no run has Car results at the paper's thresholds)" in text
+    assert "| peds | Pedestrian @ 0.5 |" in text

@@ -249,13 +249,14 @@ def make_config(preset: str = "cpu", overrides=(), mode: str | None = None) -> C
     if preset not in PRESETS:
         raise TLNetError(f"unknown preset '{preset}' (valid: {', '.join(PRESETS)})")
     cfg = PRESETS[preset]()
+    preset_classes = tuple(cfg.model.classes)
     if mode is not None:
         apply_override(cfg, f"model.mode={mode}")
     if cfg.model.mode in MODE_SCHEDULES.get(preset, {}):
         cfg.train.stage_iters = MODE_SCHEDULES[preset][cfg.model.mode]
     for item in overrides:
         apply_override(cfg, item)
-    if len(cfg.model.anchor_size) != 3 * len(cfg.model.classes) and \
+    if tuple(cfg.model.classes) != preset_classes and \
             not any(str(item).strip().startswith("model.anchor_size") for item in overrides):
         # other classes than the preset's: KITTI's class means until training measures its own
         cfg.model.anchor_size = tuple(v for c in cfg.model.classes for v in KITTI_MEAN_SIZES.get(c, (1.0, 1.0, 1.0)))

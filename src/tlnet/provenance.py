@@ -41,7 +41,9 @@ def code_version() -> dict:
     (e.g. installed from a wheel): then only the version identifies the code."""
     from . import __version__
 
-    head = _git("rev-parse", "HEAD")
+    # the package's own checkout only: an installed copy inside some other repository
+    # (a venv in a project folder) must not report that repository's commit
+    head = _git("rev-parse", "HEAD") if _git("ls-files", "--error-unmatch", str(PACKAGE / "__init__.py")) else None
     status = _git("status", "--porcelain", "--untracked-files=no") if head else None
     return {"commit": head.strip() if head else None, "dirty": None if status is None else bool(status.strip()),
             "tlnet": __version__}
@@ -144,9 +146,12 @@ def append_run(run_dir, entry: dict) -> None:
     if path.is_file():
         try:
             runs = json.loads(path.read_text(encoding="utf-8")).get("runs", [])
+            if not isinstance(runs, list) or not all(isinstance(r, dict) for r in runs):
+                raise ValueError("not a list of entries")
         except (OSError, ValueError, AttributeError):
-            # unreadable: kept aside, never overwritten, and a new history starts
-            path.replace(path.with_name("provenance.unreadable.json"))
+            # unreadable: kept aside under a name of its own (never overwritten), and a new history starts
+            stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%S%f")
+            path.replace(path.with_name(f"provenance.unreadable-{stamp}.json"))
             runs = []
     runs = [r for r in runs if r.get("id") != entry.get("id")] + [entry]
     atomic_write_text(path, json.dumps({"runs": runs}, indent=2) + "\n")

@@ -27,6 +27,9 @@ KITTI_IOU = {"Car": "0.7", "Pedestrian": "0.5", "Cyclist": "0.5"}
 
 def paper_tables(results: dict, key: str = "R11") -> str:
     """Markdown tables in the layout of the paper's Tables 1-3 (Car; rows = runs)."""
+    results = {k: r for k, r in results.items() if _has(r, "Car", PAPER_TABLES)}
+    if not results:
+        return "(no run has Car results at the paper's thresholds)"
     out = []
     for metric, thresholds, name, unit in PAPER_TABLES:
         head = "| method | " + " | ".join(f"{name} {unit}={t} (E / M / H)" for t in thresholds) + " |"
@@ -39,6 +42,13 @@ def paper_tables(results: dict, key: str = "R11") -> str:
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         out.append("\n".join(lines))
     return "\n\n".join(out)
+
+
+def _has(res: dict, cls: str, tables) -> bool:
+    """Whether an eval dict holds ``cls`` at every (metric, thresholds) of ``tables``
+    (``tlnet eval --classes`` or custom thresholds can leave them out)."""
+    entry = res.get(cls)
+    return isinstance(entry, dict) and all(t in entry.get(m, {}) for m, ts, *_ in tables for t in ts)
 
 
 def seed_groups(names) -> dict:
@@ -55,8 +65,9 @@ def seed_summary(results: dict, rows: list, seeds: list, key: str = "R11") -> st
     """Markdown: per row, moderate Car AP of each seed and mean +- std (population) over seeds."""
     head = "| row | seeds | " + " | ".join(f"{label} mod: per seed; mean +- std" for _, _, label in SUMMARY) + " |"
     lines = [head, "|---|---|" + "---|" * len(SUMMARY)]
+    need = [(m, (t,)) for m, t, _ in SUMMARY]
     for name in rows:
-        have = [s for s in seeds if f"{name}_s{s}" in results]
+        have = [s for s in seeds if f"{name}_s{s}" in results and _has(results[f"{name}_s{s}"], "Car", need)]
         if not have:
             continue
         cells = []
@@ -77,6 +88,8 @@ def class_table(results: dict) -> str:
                 continue
             n = res.get("meta", {}).get("classes", {}).get(cls, {}).get("ground_truths", {}).get("moderate", "")
             for t in ([KITTI_IOU[cls], "0.5"] if cls == "Car" else [KITTI_IOU[cls]]):
+                if not _has(res, cls, [("3d", (t,)), ("bev", (t,))]):
+                    continue
                 cells = [f"{res[cls][m][t]['R11']['moderate']:.2f} / {res[cls][m][t]['R40']['moderate']:.2f}"
                          for m in ("3d", "bev")]
                 lines.append(f"| {name} | {cls} @ {t} | {n} | " + " | ".join(cells) + " |")

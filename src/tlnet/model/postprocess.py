@@ -68,7 +68,7 @@ def class_rows(x: torch.Tensor, labels, width: int) -> torch.Tensor:
     if x.shape[1] == width:
         return x
     idx = torch.as_tensor(np.asarray(labels), dtype=torch.long, device=x.device)
-    return x.view(len(x), -1, width)[torch.arange(len(x), device=x.device), idx]
+    return x.reshape(len(x), x.shape[1] // width, width)[torch.arange(len(x), device=x.device), idx]
 
 
 def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor, cfg: ModelConfig) -> tuple:
