@@ -64,3 +64,9 @@ def write_two_car_scene(root: Path) -> Path:
     (root / "ImageSets").mkdir()
     (root / "ImageSets" / "train.txt").write_text("".join(i + "\n" for i in ids))
     return root
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The two-car scene, written once per test module (a module may define its own `scene`)."""
+    return write_two_car_scene(tmp_path_factory.mktemp("scene"))

@@ -21,17 +21,10 @@ from tlnet.inference import load_model, predict_frame
 from tlnet.model.detector import TLNet
 from tlnet.training import train
 
-from conftest import write_two_car_scene
-
 W, H = 1242, 375
 HAS_CUDA = torch.cuda.is_available()
 
 # ------------------------------------------------------------------ fixtures (the two-car scene of conftest.py)
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return write_two_car_scene(tmp_path_factory.mktemp("scene"))
 
 
 @pytest.fixture(scope="module")

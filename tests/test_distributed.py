@@ -18,16 +18,9 @@ from tlnet.model.backbone import FrameBatchNorm
 from tlnet.model.detector import TLNet, make_input
 from tlnet.model.inputs import Targets
 
-from conftest import write_two_car_scene
-
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 # dropout and flip off: the runs compared below must draw nothing that depends on the split
 EXACT = ["--set", "model.dropout=0", "--set", "train.flip=0", "--set", "train.threads=1"]
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return write_two_car_scene(tmp_path_factory.mktemp("scene"))
 
 
 def tiny_model(mode="stereo", **model):

@@ -13,14 +13,9 @@ from tlnet.cli import main as cli_main
 from tlnet.config import make_config
 from tlnet.training import train
 
-from conftest import REPO, write_two_car_scene
+from conftest import REPO
 
 SETTINGS = ["train.threads=1"]
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    return write_two_car_scene(tmp_path_factory.mktemp("scene"))
 
 
 @pytest.fixture(scope="module")
