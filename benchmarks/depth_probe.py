@@ -17,6 +17,9 @@ trained model scores the moved box:
 * ``dz after``: median depth error of the moved box once the refinement head's
   regression is applied: 0 would be a head that brings every shifted box back; equal
   to the shift, a head that does not correct depth at all.
+* ``dz aligned`` (stereo only): the same once the stereo depth alignment
+  (:mod:`tlnet.model.alignment`, ``model.stereo_align``) has moved the regressed box, with
+  the checkpoint's search settings, whether or not its config turns the step on.
 * ``s rpn`` / ``s refine`` (stereo only): the mean over channels of the coherence s_i of
   the left/right RoI pair of the moved box, on the model's own RPN and refinement crops:
   TLNet's premise is that s_i is highest when the 3D box is where the object is.
@@ -66,6 +69,7 @@ def main() -> None:
     ds = KittiDataset(args.data, args.split, stereo=stereo)
     sums = {k: np.zeros(len(shifts)) for k in ("refine p", "rpn p", "s rpn", "s refine", "s image", "r image")}
     dz_after = [[] for _ in shifts]
+    dz_aligned = [[] for _ in shifts]
     count = 0
     with torch.no_grad():
         for i in range(min(args.frames, len(ds))):
@@ -92,6 +96,7 @@ def main() -> None:
                 refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation)
                 dz_after[k].append(np.abs(refined[:, 2] - gt[:, 2]))
                 if stereo:
+                    dz_aligned[k].append(np.abs(model.align(refined, inp).boxes[:, 2] - gt[:, 2]))
                     image_crops = model.roi_crops(images, boxes, inp, "refine")
                     for name, (left, right), variant in (("s rpn", rpn_crops, cfg.model.coherence),
                                                          ("s refine", refine_crops, cfg.model.coherence),
@@ -99,9 +104,12 @@ def main() -> None:
                                                          ("r image", image_crops, "official")):
                         sums[name][k] += coherence_scores(left, right, variant).mean(1).sum().item()
             count += len(gt)
-    keys = ["refine p", "rpn p", "dz after"] + (["s rpn", "s refine", "s image", "r image"] if stereo else [])
+    keys = ["refine p", "rpn p", "dz after"] + (["dz aligned", "s rpn", "s refine", "s image", "r image"]
+                                                 if stereo else [])
     means = {k: sums[k] / max(count, 1) for k in keys if k in sums}
     means["dz after"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_after])
+    if stereo:
+        means["dz aligned"] = np.array([np.median(np.concatenate(v)) if v else np.nan for v in dz_aligned])
     print(f"{args.checkpoint}: {cfg.model.mode}, {count} cars (moderate, z < {args.max_depth:g} m) of {min(args.frames, len(ds))} "
           f"{args.split} frames")
     print("| shift (m) | " + " | ".join(keys) + " |")

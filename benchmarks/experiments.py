@@ -14,7 +14,9 @@ seed-to-seed spread (3-5 AP for one seed on synthetic data).
 The ablation of the ``cpu`` preset (832x256, issue 15): ``mono_30`` (mono with the
 ``cpu`` preset's own mono schedule, 8,800 iterations: 30 minutes alone, equal wall time
 with stereo), ``mono_eq`` (mono at stereo's 4,600 iterations: equal iterations),
-``stereo``, ``stereo_official``, ``add``, ``concat`` (all at 4,600). ``three`` (issue 18):
+``stereo``, ``stereo_official``, ``add``, ``concat`` (all at 4,600); ``stereo_align``: the
+``stereo`` row's checkpoint evaluated with the stereo depth alignment on (beyond the paper;
+it trains nothing, and trains ``stereo`` first when that row is missing). ``three`` (issue 18):
 Car, Pedestrian and Cyclist in one stereo model, to hold against ``stereo`` (Car only);
 when a row has other classes than Car, a table of every class at KITTI's thresholds
 (moderate, R11 and R40) follows.
@@ -75,12 +77,25 @@ ROWS = {  # the extra tlnet train arguments of each row
     "stereo_seed2": ["--mode", "stereo", "--set", "train.seed=2"],
 }
 
+# rows that train nothing: another row's checkpoint inferred with other inference settings
+# (RUN = OUT/ROW[_sSEED] holds results/ and eval.json; results/inference.json names the checkpoint)
+DERIVED = {
+    # TLNet with the stereo depth alignment (tlnet.model.alignment) at inference: the same weights
+    "stereo_align": ("stereo", ["model.stereo_align=true"]),
+}
+
 
 def run(cmd: list) -> float:
     print("+ " + " ".join(cmd), flush=True)
     t = time.time()
     subprocess.run(cmd, check=True)
     return time.time() - t
+
+
+def evaluate(tlnet: list, args, run_dir: Path, ev: Path) -> None:
+    run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),
+                 "--result-dir", str(run_dir / "results"),
+                 "--split", str(Path(args.data) / "ImageSets" / f"{args.val_split}.txt"), "--json", str(ev)])
 
 
 def without_model_sets(argv: list) -> list:
@@ -113,10 +128,25 @@ def main() -> None:
     results, timing = {}, {}
     seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [None]
     runs = [(name, seed) for seed in seeds for name in args.rows.split(",")]  # every row's seed 0 first
+    # a derived row needs its source row's checkpoint: the source row runs (and is reported) first
+    for name, seed in list(runs):
+        if name in DERIVED and (DERIVED[name][0], seed) not in runs:
+            runs.insert(runs.index((name, seed)), (DERIVED[name][0], seed))
     for name, seed in runs:
         key = name if seed is None else f"{name}_s{seed}"
         run_dir = out / key
         ckpt, ev = run_dir / "final.pt", run_dir / "eval.json"
+        if name in DERIVED:
+            source, settings = DERIVED[name]
+            if not ev.exists():
+                src = out / (source if seed is None else f"{source}_s{seed}") / "final.pt"
+                t_infer = run(tlnet + ["infer", "--checkpoint", str(src), "--data", args.data, "--split",
+                                       args.val_split, "--out", str(run_dir / "results"), "--no-progress", "--force"]
+                              + sum((["--set", s] for s in settings), []))
+                evaluate(tlnet, args, run_dir, ev)
+                timing[key] = {"infer_s": round(t_infer)}
+            results[key] = json.loads(ev.read_text())
+            continue
         if not (ckpt.exists() and ev.exists()):
             extra = sum((["--set", s] for s in args.overrides), [])
             if seed is not None:
@@ -131,9 +161,7 @@ def main() -> None:
                                    "--out", str(run_dir), "--no-progress"] + row)
             t_infer = run(tlnet + ["infer", "--checkpoint", str(ckpt), "--data", args.data, "--split", args.val_split,
                                    "--out", str(run_dir / "results"), "--no-progress", "--force"])
-            run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),
-                         "--result-dir", str(run_dir / "results"),
-                         "--split", str(Path(args.data) / "ImageSets" / f"{args.val_split}.txt"), "--json", str(ev)])
+            evaluate(tlnet, args, run_dir, ev)
             timing[key] = {"train_s": round(t_train), "infer_s": round(t_infer)}
         results[key] = json.loads(ev.read_text())
     # the tables come from the run folders (tlnet.evaluation.report, as `tlnet report` prints them)

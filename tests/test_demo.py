@@ -8,6 +8,7 @@ import torch
 
 from tlnet.cli import main
 from tlnet.data.dataset import KittiDataset
+from tlnet.data.kitti import read_labels
 from tlnet.geometry import gravity_center, project_points
 from tlnet.inference import load_model
 from tlnet.model.detector import CELL, TLNet, make_input
@@ -78,7 +79,18 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3
         assert (out / mode / "final.pt").exists()
         assert_learned(out / mode, out / "data")
+    # the stereo model once more with the depth alignment: the same detections, moved along the left
+    # ray and perhaps turned (sizes and scores as they were)
+    assert "| stereo_align |" in report and "| stereo_align |" in printed
+    align = json.loads((out / "stereo_align" / "eval.json").read_text())
+    assert align["meta"]["frames"] == 3
+    for fid in KittiDataset(out / "data", "val").ids:
+        plain = read_labels(out / "stereo" / "results" / f"{fid}.txt")
+        moved = read_labels(out / "stereo_align" / "results" / f"{fid}.txt")
+        assert len(plain.boxes) == len(moved.boxes)
+        assert np.allclose(plain.score, moved.score) and np.allclose(plain.boxes[:, 3:6], moved.boxes[:, 3:6], atol=0.01)
     pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
+    assert any(p.endswith("_stereo_align.png") for p in pictures)
     assert any(p.endswith("_stereo.png") for p in pictures) and any(p.endswith("_mono.png") for p in pictures)
     assert any(p.endswith("_coherence.png") for p in pictures) and "coherence score s_i" in report
     stamp = (out / "mono" / "final.pt").stat().st_mtime_ns

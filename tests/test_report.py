@@ -88,3 +88,18 @@ def test_runs_without_car_results_leave_the_car_tables_out(tmp_path):
     text = build_report([run])
     assert "(no run has Car results at the paper's thresholds)" in text
     assert "| peds | Pedestrian @ 0.5 |" in text
+
+
+def test_a_row_inferred_from_another_runs_checkpoint_carries_that_training_and_its_settings(tmp_path):
+    source = make_run(tmp_path, "stereo_s0", 0.0)
+    derived = make_run(tmp_path, "stereo_align_s0", 0.0)
+    (derived / "provenance.json").unlink()  # it trained nothing
+    (derived / "results").mkdir()
+    (derived / "results" / "inference.json").write_text(json.dumps({
+        "checkpoint": str(source / "final.pt"), "overrides": ["model.stereo_align=true"]}))
+    lines = build_report([source, derived]).splitlines()
+    assert "| stereo_align_s0 | abc1234567 | 2.14.1 | 1 | cpu | fp32 | 1 | 0-8 | 1.5 | " \
+           "`tlnet train --out stereo_s0; infer --set model.stereo_align=true` |" in lines
+    # without inference.json it says that nothing was recorded
+    (derived / "results" / "inference.json").unlink()
+    assert any(line.startswith("| stereo_align_s0 | no provenance.json") for line in build_report([derived]).splitlines())

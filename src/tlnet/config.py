@@ -107,6 +107,17 @@ class ModelConfig:
     # 5x5 / 7x7 input, which are then average-pooled (the paper does not say; the official
     # code measures on 16x16 and 32x32 crops). 1: on the head's input itself.
     coherence_pool: tuple = (3, 4)
+    # -- beyond the paper: stereo depth alignment (tlnet.model.alignment). Each final box is
+    # slid along its left ray to the depth at which the right image matches the left one over
+    # the box; inference only (no parameter depends on it), stereo only
+    stereo_align: bool = False
+    align_range: float = 2.0  # the depth search spans +-max(align_range m, align_range_frac * depth)
+    align_range_frac: float = 0.1
+    align_steps: int = 41  # candidate depths in that span
+    # then this many headings over 180 degrees are tried at the depth found (0: none); a box
+    # turns only where that lowers the photometric cost by align_yaw_gain (a fraction)
+    align_yaws: int = 8
+    align_yaw_gain: float = 0.1
 
 
 @dataclass
@@ -438,6 +449,12 @@ MODEL_RULES = {
     "coherence": _one_of("cosine", "official"),
     "fused_maps": _one_of("raw", "official"),
     "coherence_pool": _entries(2, lambda x: _is_int(x) and x >= 1, "2 integers >= 1 (RPN, refinement)"),
+    "stereo_align": _FLAG,
+    "align_range": _positive(),
+    "align_range_frac": _between(0, 1),
+    "align_steps": _integer(3),
+    "align_yaws": _integer(0, " (0: the heading is kept)"),
+    "align_yaw_gain": _between(0, 1),
 }
 
 TRAIN_RULES = {
@@ -507,7 +524,8 @@ LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_m
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
 INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
-                  "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold")
+                  "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold", "stereo_align",
+                  "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain")
 # Run settings that inference honours too: the numeric precision and the memory layout.
 INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 

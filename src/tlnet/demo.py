@@ -4,6 +4,8 @@ Everything lands in one folder (default ``runs/demo``)::
 
     data/                 the synthetic dataset (KITTI layout)
     mono/, stereo/        training runs (final.pt), val results, eval.json
+    stereo_align/         the stereo model's val results and eval.json with the stereo depth
+                          alignment on (tlnet.model.alignment; beyond the paper, no training)
     report.md             paper-style tables, curves and pictures
     curves/, pictures/    recall-precision PNGs/CSVs, boxes on images + bird's-eye view
 
@@ -21,6 +23,10 @@ from .atomic import atomic_write_text
 from .errors import TLNetError
 
 MODES = ("mono", "stereo")
+# evaluated rows: each mode's own model, and the stereo model once more with the stereo depth
+# alignment switched on at inference (the same weights)
+ROWS = {"mono": ("mono", ()), "stereo": ("stereo", ()),
+        "stereo_align": ("stereo", ("model.stereo_align=true",))}
 PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 from .evaluation.report import paper_tables
 
@@ -56,22 +62,25 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
             cfg = make_config("demo", list(overrides), mode=mode)
             train(cfg, data, "train", run_dir, resume=(run_dir / "last.pt").exists(), progress=progress)
             timing[f"train_{mode}_s"] = round(time.time() - t, 1)
-        ev = run_dir / "eval.json"
+    import json
+
+    for row, (mode, settings) in ROWS.items():
+        row_dir = out / row
+        ev = row_dir / "eval.json"
         if not ev.exists():
             t = time.time()
-            run_inference(ckpt, data, "val", run_dir / "results", progress=progress, overwrite=True)
-            timing[f"infer_{mode}_s"] = round(time.time() - t, 1)
-            res, curves = evaluate_folders(data / "training" / "label_2", run_dir / "results",
+            run_inference(out / mode / "final.pt", data, "val", row_dir / "results", progress=progress,
+                          overwrite=True, overrides=settings)
+            timing[f"infer_{row}_s"] = round(time.time() - t, 1)
+            res, curves = evaluate_folders(data / "training" / "label_2", row_dir / "results",
                                            split=data / "ImageSets" / "val.txt", return_curves=True)
             write_json(ev, res)
-            write_curve_plots(curves, out / "curves" / mode)
-        import json
-
-        results[mode] = json.loads(ev.read_text())
+            write_curve_plots(curves, out / "curves" / row)
+        results[row] = json.loads(ev.read_text())
     # qualitative pictures: the first few val frames with cars, both models
     pictures = []
     ds = KittiDataset(data, "val", stereo=True)
-    models = {mode: load_model(out / mode / "final.pt", "cpu")[0] for mode in MODES}
+    models = {row: load_model(out / mode / "final.pt", "cpu", settings)[0] for row, (mode, settings) in ROWS.items()}
     shown, first_frame = 0, None
     for i in range(len(ds)):
         frame = ds[i]
@@ -106,10 +115,13 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
              f"Synthetic scenes: {frames} frames (seed {seed}), half for training and half for evaluation; "
              "`demo` preset (416x128 input, short staged schedule); evaluation on the val half, Car, "
              "KITTI protocol, AP|R11 (the paper's metric). AP_LOC is the paper's centre-distance metric "
-             "(not an official KITTI number).", "", paper_tables(results), "",
+             "(not an official KITTI number). `stereo_align` is the stereo model's detections moved in "
+             "depth by the stereo depth alignment (`model.stereo_align`, beyond the paper: each box slid "
+             "along its left ray to where the right image matches the left one; same weights).", "",
+             paper_tables(results), "",
              "AP|R40 of the same runs:", "", paper_tables(results, "R40"), "",
              "## Recall-precision curves", ""]
-    for mode in MODES:
+    for mode in ROWS:
         # hidden names are temporary files of an interrupted earlier run (tlnet.atomic)
         for png in sorted(p for p in (out / "curves" / mode).glob("*.png") if not p.name.startswith(".")):
             lines.append(f"![{mode} {png.stem}]({png.relative_to(out)})")

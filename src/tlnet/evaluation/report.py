@@ -121,6 +121,27 @@ def provenance_table(runs: dict) -> str:
     return "\n".join(lines)
 
 
+def _inference_entries(results_dir: Path) -> list:
+    """The training provenance of the checkpoint a result folder's inference.json names, each
+    entry's command followed by the inference settings that differ (e.g. ``--set
+    model.stereo_align=true``); [] when there is none."""
+    from ..provenance import read_run
+
+    inference = results_dir / "inference.json"
+    found = read_run(results_dir) if inference.is_file() else None
+    if not found:
+        return []
+    try:
+        overrides = json.loads(inference.read_text(encoding="utf-8")).get("overrides", [])
+    except (OSError, ValueError):
+        overrides = []
+    extra = " ".join(f"--set {o}" for o in overrides)
+    entries = [dict(e) for e in found["runs"]]
+    for e in entries:
+        e["command"] = f"{e.get('command', '')}; infer {extra}" if extra else e.get("command", "")
+    return entries
+
+
 def load_runs(run_dirs) -> tuple:
     """({name: eval dict}, {name: (provenance entries, eval meta)}) of run folders; the
     name is the folder's name. A folder without eval.json raises a one-line TLNetError."""
@@ -139,6 +160,8 @@ def load_runs(run_dirs) -> tuple:
                 entries = json.loads((run / "provenance.json").read_text(encoding="utf-8")).get("runs", [])
             except ValueError:
                 entries = []
+        else:  # a row evaluated from another run's checkpoint (RUN/results/inference.json names it)
+            entries = _inference_entries(run / "results")
         prov[run.name] = (entries, results[run.name].get("meta", {}))
     return results, prov
 

@@ -38,6 +38,7 @@ from torchvision.ops import roi_align
 from ..config import ModelConfig, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray
 from . import precision as amp
+from .alignment import align_depth
 from .anchors import anchor_grid, centre_cells, encode_refine, encode_rpn, frame_anchors, objectness_targets, \
     to_axis_aligned
 from .backbone import VGGPyramid
@@ -419,6 +420,13 @@ class TLNet(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
+    def align(self, boxes: np.ndarray, inp: FrameInput):
+        """Stereo depth alignment of (N, 7) boxes on the frame's input pair
+        (:func:`tlnet.model.alignment.align_depth`, with the config's search span)."""
+        cfg = self.cfg
+        return align_depth(boxes, inp.images[0], inp.images[1], inp.P2, inp.P3, inp.image_size, cfg.align_range,
+                           cfg.align_range_frac, cfg.align_steps, yaws=cfg.align_yaws, yaw_gain=cfg.align_yaw_gain)
+
     @torch.no_grad()
     def detect(self, frames: list) -> list:
         """Detections of a batch of frames, one :meth:`predict` dict per frame."""
@@ -449,5 +457,8 @@ class TLNet(nn.Module):
         with self._part("refinement head + decoding + NMS"):
             cls, box, ori = self.run_head(self.refine, x)
             boxes, scores, labels = detections(props, cls, box, ori, cfg)
+        if self.stereo and cfg.stereo_align and len(boxes):
+            with self._part("stereo depth alignment"):
+                boxes = self.align(boxes, inp).boxes
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
                 "proposals": props}

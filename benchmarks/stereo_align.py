@@ -1,0 +1,117 @@
+"""How well the stereo depth alignment alone finds depth: true boxes slid along their ray, then aligned.
+
+Usage:
+    python benchmarks/stereo_align.py --data ROOT [--split val] [--frames 100] [--max-depth 30]
+        [--input 832x256] [--noise 0] [--shifts=-2,-1,-0.5,0,0.5,1,2] [--plot align.png]
+
+No model: every labelled Car of the frames (moderate or easier, nearer than ``--max-depth``
+m) is moved along the left camera's ray by each shift, optionally disturbed as a detector's
+box would be (``--noise k``: lateral x error N(0, 0.3k m), yaw error N(0, 0.2k rad), sizes
+times exp(N(0, 0.1k))), and :func:`tlnet.model.alignment.align_depth` moves it back using the
+stereo pair resized to ``--input`` (the network's input; ``model.align_*`` defaults).
+Prints the median and 80th percentile of the depth error after the alignment, the share of
+boxes it moved, and the time per box; ``--plot`` draws the cost curves of a few cars.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from tlnet.atomic import atomic_path
+from tlnet.config import make_config
+from tlnet.data.dataset import KittiDataset
+from tlnet.evaluation.kitti import in_difficulty
+from tlnet.geometry import slide_along_ray
+from tlnet.model.alignment import align_depth
+from tlnet.model.inputs import make_input
+
+
+def disturb(boxes: np.ndarray, k: float, rng: np.random.Generator) -> np.ndarray:
+    """(N, 7) boxes with a detector-like error of scale ``k`` (module docstring)."""
+    b = boxes.copy()
+    b[:, 0] += rng.normal(0, 0.3 * k, len(b))
+    b[:, 6] += rng.normal(0, 0.2 * k, len(b))
+    b[:, 3:6] *= np.exp(rng.normal(0, 0.1 * k, (len(b), 3)))
+    return b
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--max-depth", type=float, default=30.0)
+    ap.add_argument("--input", default="832x256", help="network input WxH (default: the cpu preset's)")
+    ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--shifts", default="-2,-1,-0.5,0,0.5,1,2")
+    ap.add_argument("--plot", default=None)
+    args = ap.parse_args()
+    w, h = (int(v) for v in args.input.lower().split("x"))
+    cfg = make_config("cpu", [f"model.image_width={w}", f"model.image_height={h}", "model.mode=stereo"]).model
+    shifts = [float(s) for s in args.shifts.split(",")]
+    ds = KittiDataset(args.data, args.split, stereo=True)
+    err = {s: [] for s in shifts}
+    moved = {s: [] for s in shifts}
+    curves = []
+    seconds, boxes_done = 0.0, 0
+    for i in range(min(args.frames, len(ds))):
+        frame = ds[i]
+        cars = frame.labels.of_type("Car")
+        keep = in_difficulty(cars.box2d[:, 3] - cars.box2d[:, 1], cars.occluded, cars.truncated, "moderate")
+        keep &= cars.boxes[:, 2] < args.max_depth
+        if not keep.any():
+            continue
+        gt = cars.boxes[keep]
+        inp = make_input(frame, cfg)
+        rng = np.random.default_rng(i)
+        for s in shifts:
+            boxes = slide_along_ray(gt, frame.P2, s)
+            if args.noise:
+                boxes = disturb(boxes, args.noise, rng)
+            t = time.perf_counter()
+            res = align_depth(boxes, inp.images[0], inp.images[1], frame.P2, frame.P3, frame.image_size,
+                              cfg.align_range, cfg.align_range_frac, cfg.align_steps, yaws=cfg.align_yaws,
+                              yaw_gain=cfg.align_yaw_gain)
+            seconds += time.perf_counter() - t
+            boxes_done += len(boxes)
+            err[s].append(np.abs(res.boxes[:, 2] - gt[:, 2]))
+            moved[s].append(res.moved)
+            if s == 1.0 and len(curves) < 6:
+                curves += [(frame.frame_id, gt[j, 2], res.shifts[j] + boxes[j, 2], res.cost[j])
+                           for j in range(min(len(gt), 6 - len(curves)))]
+    n = len(np.concatenate(err[shifts[0]])) if err[shifts[0]] else 0
+    print(f"{n} cars (moderate, z < {args.max_depth:g} m) of {min(args.frames, len(ds))} {args.split} frames, "
+          f"input {w}x{h}, noise {args.noise:g}; {1000 * seconds / max(boxes_done, 1):.1f} ms per box")
+    print("| shift (m) | median depth error after (m) | 80th percentile (m) | moved |")
+    print("|---|---|---|---|")
+    for s in shifts:
+        e = np.concatenate(err[s]) if err[s] else np.array([np.nan])
+        m = np.concatenate(moved[s]) if moved[s] else np.array([False])
+        print(f"| {s:+.1f} | {np.median(e):.3f} | {np.percentile(e, 80):.3f} | {m.mean():.2f} |")
+    if args.plot and curves:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for fid, z, depths, cost in curves:
+            line, = ax.plot(depths, cost, lw=1.2, label=f"{fid}, car at {z:.1f} m")
+            ax.axvline(z, color=line.get_color(), lw=0.8, ls="--")
+        ax.set_xlabel("candidate depth of the box (m); dashed: the true depth")
+        ax.set_ylabel("photometric cost")
+        ax.set_title("stereo depth alignment: boxes slid +1 m, cost of each candidate depth", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, format="png", dpi=110)
+        print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+    torch.set_grad_enabled(False)
+    main()

@@ -1,0 +1,265 @@
+"""Stereo depth alignment: move each detected box along its left ray to the depth at which
+the right image matches the left one over the box.
+
+Beyond the paper (``model.stereo_align``, off by default; ``model.align_*`` set the search).
+Why it exists: TLNet's coherence s_i is a per-channel cosine over the whole RoI, so it says *that* the two views
+disagree but not *which way*, and a box 1 m too far at 20 m moves the right RoI by only
+0.6 px at 832 px. The refinement head therefore learns little depth from it
+(docs/results.md, depth probe). The pixels themselves hold the answer: for the right depth
+every surface point of the car lands in the right image where its colour is. This step
+reads it off directly, with no parameters to train.
+
+For one box ``b`` (KITTI rectified frame, :mod:`tlnet.geometry.boxes`) and a candidate
+depth change ``dz``:
+
+1. points: a ``grid`` of pixels inside the lower, inner part of the box's left 2D
+   projection (``region``: fractions of its width and height; the lower part holds the
+   body and wheels, the upper part windows and the background above the roof);
+2. each pixel's ray from the left camera centre is intersected with the box slid along its
+   centre's ray by ``dz`` (:func:`tlnet.geometry.slide_along_ray`): the pixel's 3D point if
+   the box were at that depth (a ray that misses the box takes the point at the depth it
+   had at ``dz = 0`` plus ``dz``);
+3. the point is projected with P3 and the right image sampled there (bilinear);
+4. cost(dz) = mean over points of the absolute difference of the left and right values,
+   each view's mean over the points removed first (robust to a gain between the cameras),
+   truncated at ``truncate`` (an occluder or background pixel costs at most that).
+
+The candidates are ``steps`` depths evenly spread over +-max(``range_m``, ``range_frac`` * z),
+the minimum is refined by a parabola through its neighbours, and a box is moved only where
+the curve has a clear minimum (``min_contrast``: the minimum at least that fraction below the
+curve's median cost). Points outside the right image at any candidate are left out.
+
+The heading (``yaws``): where the box's yaw is wrong, so is the depth profile of its surface,
+and the depth found is biased by up to half the difference of its length and width. So the
+heading can be searched too: ``yaws`` headings over 180 degrees, each at a quarter of the
+depth candidates, then finer turns; a box turns only where that lowers the cost by a clear
+fraction (``yaw_gain``), so a detector whose headings are right keeps them (measured:
+benchmarks/stereo_align.py, docs/results.md).
+
+Pixels: the images are the network's inputs (resized, mean-subtracted), so the projections
+are scaled to input pixels with pixel centres kept: ``u_in = (u + 0.5) * sx - 0.5``, the
+mapping of the resize (bilinear, half-pixel centres).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..geometry import camera_center, project_box3d_to_2d, slide_along_ray, wrap_angle
+
+
+@dataclass
+class AlignResult:
+    """boxes: (N, 7) moved boxes; dz: (N,) depth change applied (0 where not moved);
+    moved: (N,) bool; shifts: (N, S) candidate depth changes; cost: (N, S) their costs
+    (NaN for a box without usable points)."""
+
+    boxes: np.ndarray
+    dz: np.ndarray
+    moved: np.ndarray
+    shifts: np.ndarray
+    cost: np.ndarray
+
+
+def input_projection(P: np.ndarray, image_size, input_size) -> np.ndarray:
+    """(3, 4) projection into the network input of ``input_size`` (W_in, H_in) of an image of
+    ``image_size`` (W, H) resized with half-pixel centres."""
+    sx, sy = input_size[0] / image_size[0], input_size[1] / image_size[1]
+    A = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    return A @ np.asarray(P, dtype=np.float64)
+
+
+def ray_box_depth(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Ray parameter of the first hit of each ray with its box (slab method).
+
+    origin: (3,) ray origin; dirs: (N, M, 3) directions; boxes: (N, 7) or (N, S, 7)
+    broadcast against the rays as (N, S, M). Returns t with hit = origin + t * dir, shape
+    (N, S, M) (or (N, M) for (N, 7) boxes); NaN where the ray misses the box or it lies
+    behind the origin.
+    """
+    single = boxes.ndim == 2
+    b = boxes[:, None] if single else boxes  # (N, S, 7)
+    cos, sin = np.cos(b[..., 6]), np.sin(b[..., 6])
+    # box frame: local = R_y^T (p - centre); R_y = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    def to_local(v):  # v: (N, S, M, 3) -> local (a, y, b)
+        c, s = cos[..., None], sin[..., None]
+        return np.stack([c * v[..., 0] - s * v[..., 2], v[..., 1], s * v[..., 0] + c * v[..., 2]], axis=-1)
+
+    p = to_local(np.broadcast_to(origin - b[..., None, :3], b.shape[:2] + (1, 3)))  # (N, S, 1, 3)
+    d = to_local(np.broadcast_to(dirs[:, None], (b.shape[0], b.shape[1]) + dirs.shape[1:]))  # (N, S, M, 3)
+    h, w, l = b[..., 3], b[..., 4], b[..., 5]
+    lo = np.stack([-l / 2, -h, -w / 2], axis=-1)[..., None, :]
+    hi = np.stack([l / 2, np.zeros_like(h), w / 2], axis=-1)[..., None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - p) / d, (hi - p) / d
+    # a direction component of 0 gives +-inf (or NaN inside the slab: 0/0): inside -> no limit
+    inside = (p >= lo) & (p <= hi)
+    tmin = np.where(np.isnan(t1) | np.isnan(t2), np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    tmax = np.where(np.isnan(t1) | np.isnan(t2), np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    near, far = tmin.max(axis=-1), tmax.min(axis=-1)
+    t = np.where((near <= far) & (near > 0), near, np.nan)
+    return t[:, 0] if single else t
+
+
+def _sample(image: torch.Tensor, uv: np.ndarray) -> torch.Tensor:
+    """Bilinear values (C, *uv.shape[:-1]) of a (C, H, W) image at pixel coordinates (u, v)
+    (pixel centres at integers)."""
+    c, h, w = image.shape
+    g = torch.as_tensor(uv.reshape(1, -1, 1, 2), dtype=torch.float32, device=image.device).clone()
+    g[..., 0] = g[..., 0] * (2.0 / max(w - 1, 1)) - 1.0
+    g[..., 1] = g[..., 1] * (2.0 / max(h - 1, 1)) - 1.0
+    out = F.grid_sample(image[None].float(), g, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.reshape(c, *uv.shape[:-1])
+
+
+def _costs(cands: np.ndarray, fill_dz: np.ndarray, rays: dict, right: torch.Tensor, truncate: float):
+    """Photometric cost (N, S) of candidate boxes (N, S, 7) of the same N detections, and the
+    (N,) number of points each detection's costs are taken over. ``fill_dz`` (N, S): the depth
+    change a ray that misses a candidate takes on top of its depth on the detection itself."""
+    centre, dirs, uv, hit0, z0, lv = (rays[k] for k in ("centre", "dirs", "uv", "hit0", "z0", "lv"))
+    h_in, w_in = right.shape[-2:]
+    t = ray_box_depth(centre, dirs, cands)  # (N, S, M)
+    t_fill = (z0[:, None] + fill_dz[..., None] - centre[2]) / dirs[:, None, :, 2]
+    t = np.where(np.isfinite(t), t, t_fill)
+    pts = centre + t[..., None] * dirs[:, None]  # (N, S, M, 3)
+    P3i = rays["P3i"]
+    hom = pts @ P3i[:, :3].T + P3i[:, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv_r = hom[..., :2] / hom[..., 2:3]  # (N, S, M, 2)
+    inside = (hom[..., 2] > 0) & (uv_r[..., 0] >= 0) & (uv_r[..., 0] <= w_in - 1) & \
+        (uv_r[..., 1] >= 0) & (uv_r[..., 1] <= h_in - 1)
+    # a point counts for every candidate or for none, so that the costs compare
+    use = hit0 & inside.all(axis=1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w_in - 1)  # (N, M)
+    with torch.no_grad():
+        rv = _sample(right, np.nan_to_num(uv_r))  # (C, N, S, M)
+        w = torch.as_tensor(use, dtype=torch.float32, device=lv.device)  # (N, M)
+        count = w.sum(1)
+        denom = count.clamp_min(1.0)
+        # each view's mean over the points removed: a gain between the cameras costs nothing
+        lc = lv - (lv * w).sum(-1, keepdim=True) / denom[:, None]
+        rc = rv - (rv * w[:, None]).sum(-1, keepdim=True) / denom[:, None, None]
+        diff = (lc[:, :, None] - rc).abs().sum(0).clamp_max(truncate)  # (N, S, M)
+        cost = ((diff * w[:, None]).sum(-1) / denom[:, None]).cpu().numpy().astype(np.float64)
+    return cost, count.cpu().numpy()
+
+
+def _best(cost: np.ndarray, shifts: np.ndarray, min_contrast: float) -> tuple:
+    """(N,) best shift (parabola through the minimum and its neighbours) and (N,) whether the
+    curve's minimum is clear, of costs (N, S) over evenly spaced shifts (N, S)."""
+    n, steps = cost.shape
+    ok = np.isfinite(cost).all(axis=1)
+    k = np.where(ok, np.argmin(np.where(ok[:, None], cost, 0.0), axis=1), 0)
+    rows = np.arange(n)
+    kk = np.clip(k, 1, steps - 2)
+    c0, c1, c2 = cost[rows, kk - 1], cost[rows, kk], cost[rows, kk + 1]
+    curv = c0 - 2 * c1 + c2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        frac = np.where((curv > 0) & (k == kk), 0.5 * (c0 - c2) / curv, 0.0)
+    step = shifts[:, 1] - shifts[:, 0]
+    best = shifts[rows, k] + np.clip(np.nan_to_num(frac), -0.5, 0.5) * step
+    median = np.full(n, np.nan)
+    if ok.any():
+        median[ok] = np.median(cost[ok], axis=1)
+    with np.errstate(invalid="ignore"):
+        contrast = (median - cost[rows, k]) / np.maximum(median, 1e-9)
+    return best, ok & (contrast >= min_contrast)
+
+
+def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: np.ndarray, P3: np.ndarray,
+                image_size, range_m: float = 2.0, range_frac: float = 0.1, steps: int = 41, grid=(8, 16),
+                region=(0.15, 0.5, 0.85, 0.95), truncate: float = 30.0, min_contrast: float = 0.05,
+                yaws: int = 0, yaw_gain: float = 0.03) -> AlignResult:
+    """Stereo depth alignment of (N, 7) boxes (module docstring).
+
+    left, right: (C, H_in, W_in) images of one frame (the network inputs); P2, P3: (3, 4)
+    projections in original pixels of an image of ``image_size`` (W, H).
+
+    ``yaws > 0``: after the depth search, ``yaws`` headings evenly over 180 degrees (a box
+    looks the same turned by 180) are tried at the depth found; a box takes the best one where
+    it lowers the cost by at least ``yaw_gain`` (a fraction), and its depth is searched again
+    with that heading; then twice more with turns of one and a half step, and of a quarter
+    step (each asking a quarter of ``yaw_gain``). The coarse round tries each heading at a
+    quarter of the depth candidates (a wrong heading biases the depth found with it). The
+    returned cost and shifts are those of the last depth search.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    n = len(boxes)
+    h_in, w_in = left.shape[-2:]
+    P2i, P3i = input_projection(P2, image_size, (w_in, h_in)), input_projection(P3, image_size, (w_in, h_in))
+    reach = np.maximum(range_m, range_frac * boxes[:, 2]) if n else np.zeros(0)
+    shifts = np.linspace(-1.0, 1.0, steps)[None] * reach[:, None]  # (N, S)
+    if n == 0:
+        return AlignResult(boxes.copy(), np.zeros(0), np.zeros(0, bool), shifts, np.zeros((0, steps)))
+    gy, gx = grid
+    fx = region[0] + (region[2] - region[0]) * (np.arange(gx) + 0.5) / gx
+    fy = region[1] + (region[3] - region[1]) * (np.arange(gy) + 0.5) / gy
+    centre = camera_center(P2i)  # the same centre as P2's: the resize only scales pixels
+    Minv = np.linalg.inv(P2i[:, :3])
+    enough = 0.25 * gx * gy  # fewer points on the box than this: no alignment
+
+    def make_rays(base: np.ndarray) -> dict:
+        """1-2. pixels of the lower, inner part of each box's left projection (input pixels),
+        their rays from the left camera centre and their depths on the box."""
+        b2d = project_box3d_to_2d(base, P2i, (w_in, h_in))[0]
+        bw, bh = b2d[:, 2] - b2d[:, 0], b2d[:, 3] - b2d[:, 1]
+        u = b2d[:, 0, None, None] + bw[:, None, None] * fx[None, None, :]
+        v = b2d[:, 1, None, None] + bh[:, None, None] * fy[None, :, None]
+        u, v = np.broadcast_arrays(u, v)
+        uv = np.stack([u, v], axis=-1).reshape(n, gy * gx, 2)  # (N, M, 2)
+        dirs = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=-1) @ Minv.T
+        t0 = ray_box_depth(centre, dirs, base)  # (N, M)
+        return {"centre": centre, "dirs": dirs, "uv": uv, "hit0": np.isfinite(t0), "z0": centre[2] + t0 * dirs[..., 2],
+                "P3i": P3i, "lv": _sample(left, np.nan_to_num(uv))}
+
+    def depth_search(base: np.ndarray):
+        slid = slide_along_ray(np.repeat(base, steps, axis=0), P2, shifts.reshape(-1)).reshape(n, steps, 7)
+        cost, count = _costs(slid, shifts, make_rays(base), right, truncate)
+        cost[count < enough] = np.nan
+        best, clear = _best(cost, shifts, min_contrast)
+        return np.where(clear, best, 0.0), clear, cost
+
+    # 3-5. the depth with the lowest cost, where the minimum is clear
+    dz, moved, cost = depth_search(boxes)
+    # headings, searched jointly with the depth: a coarse round over 180 degrees (every heading
+    # at a coarse set of depths: a wrong heading biases the depth found with it), then a fine
+    # one around the heading kept; always on the pixels of the detection as it was given
+    rays = make_rays(boxes)
+    step = np.pi / max(yaws, 1)
+    coarse = np.linspace(-1.0, 1.0, max(3, steps // 4))[None] * reach[:, None]  # (N, S')
+    # (a fine turn gains less than a coarse one: a quarter of yaw_gain is asked of it)
+    rounds = [(np.arange(yaws) * step, coarse, yaw_gain), (np.array([0.0, -1, 1, -0.5, 0.5]) * step, None, yaw_gain / 4),
+              (np.array([0.0, -0.25, 0.25]) * step, None, yaw_gain / 4)] if yaws > 0 else []
+    for turns, depths, gain in rounds:  # turn 0 first: the box as it is
+        at = boxes.copy()
+        at[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
+        base = boxes if depths is not None else at
+        d = depths if depths is not None else np.zeros((n, 1))
+        fill = d if depths is not None else dz[:, None]
+        k = d.shape[1]
+        cands = np.repeat(base[:, None], len(turns), axis=1)
+        cands[..., 6] += turns[None]
+        cands = slide_along_ray(np.repeat(cands.reshape(-1, 7), k, axis=0), P2,
+                                np.tile(np.repeat(d, len(turns), axis=0), (1, 1)).reshape(-1))
+        cands = cands.reshape(n, len(turns) * k, 7)
+        ycost, count = _costs(cands, np.repeat(fill, len(turns), axis=0).reshape(n, len(turns) * k), rays, right,
+                              truncate)
+        ycost = ycost.reshape(n, len(turns), k).min(axis=2)  # each heading at its best depth
+        ok = np.isfinite(ycost).all(axis=1) & (count >= enough)
+        j = np.argmin(np.where(ok[:, None], ycost, np.inf), axis=1)
+        turn = ok & (ycost[np.arange(n), j] <= (1.0 - gain) * ycost[:, 0])
+        if not turn.any():
+            continue
+        turned = boxes.copy()
+        turned[turn, 6] = wrap_angle(boxes[turn, 6] + turns[j[turn]])
+        dz2, moved2, cost2 = depth_search(turned)
+        keep = turn & moved2  # a new heading stays only with a clear depth
+        boxes = np.where(keep[:, None], turned, boxes)
+        dz, moved, cost = np.where(keep, dz2, dz), moved | keep, np.where(keep[:, None], cost2, cost)
+    out = boxes.copy()
+    if moved.any():
+        out[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
+    return AlignResult(out, dz, moved, shifts, cost)

@@ -1,0 +1,214 @@
+"""Stereo depth alignment (tlnet.model.alignment): ray-box depths by hand, a textured wall at
+a known disparity, rendered synthetic cars, and the detector's use of it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tlnet.config import make_config
+from tlnet.data.synth import make_scene, render_scene
+from tlnet.errors import TLNetError
+from tlnet.geometry import project_points, slide_along_ray
+from tlnet.model.alignment import align_depth, input_projection, ray_box_depth
+from tlnet.model.detector import TLNet, make_input
+from tlnet.model.inputs import preprocess
+
+
+# ---------------------------------------------------------------------- geometry by hand
+
+def test_ray_box_depth_by_hand():
+    # box: bottom centre (0, 1, 10), h = 2 (y from -1 to 1), w = 2, l = 4; ry = 0 puts the length
+    # along x (x in [-2, 2]) and the width along z (z in [9, 11])
+    box = np.array([[0.0, 1.0, 10.0, 2.0, 2.0, 4.0, 0.0]])
+    dirs = np.array([[[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 1.0, 1.0], [-0.3, 0.05, 1.0]]])
+    t = ray_box_depth(np.zeros(3), dirs, box)
+    assert t[0, 0] == pytest.approx(9.0)  # straight ahead: the near face z = 9
+    assert t[0, 1] == pytest.approx(9.0)  # x = 0.9 at z = 9: still the near face
+    assert np.isnan(t[0, 2])  # y = 9 at z = 9: far below the box (y points down), a miss
+    # x = -0.3 t reaches -2 (the side face) at t = 6.67 < 9, so the ray enters through z = 9 at
+    # x = -2.7: outside; it misses
+    assert np.isnan(t[0, 3])
+    # turned by 90 degrees the length lies along z: z in [8, 12]
+    turned = box.copy()
+    turned[0, 6] = np.pi / 2
+    assert ray_box_depth(np.zeros(3), dirs[:, :1], turned)[0, 0] == pytest.approx(8.0)
+    # a ray from inside the box leaves it: its first hit is behind the origin -> no hit
+    assert np.isnan(ray_box_depth(np.array([0.0, 0.0, 10.0]), dirs[:, :1], box)[0, 0])
+    # (N, S, 7) boxes broadcast against the rays: two depths of the same box
+    two = np.stack([box, box + [[0, 0, 5.0, 0, 0, 0, 0]]], axis=1)
+    assert ray_box_depth(np.zeros(3), dirs[:, :1], two)[0, :, 0] == pytest.approx([9.0, 14.0])
+
+
+def test_input_projection_keeps_pixel_centres():
+    P = np.array([[700.0, 0, 600, 40], [0, 700, 180, 0.2], [0, 0, 1, 0.003]])
+    pts = np.array([[1.0, 1.5, 12.0], [-4.0, 0.5, 30.0]])
+    uv = project_points(pts, P)
+    size, inp = (1242, 375), (832, 256)
+    sx, sy = inp[0] / size[0], inp[1] / size[1]
+    expect = np.stack([(uv[:, 0] + 0.5) * sx - 0.5, (uv[:, 1] + 0.5) * sy - 0.5], axis=1)
+    assert np.allclose(project_points(pts, input_projection(P, size, inp)), expect)
+
+
+# ---------------------------------------------------------------------- a wall at a known disparity
+
+F, B, W, H = 500.0, 0.5, 320, 160
+P2 = np.array([[F, 0, W / 2, 0], [0, F, H / 2, 0], [0, 0, 1, 0]])
+P3 = np.array([[F, 0, W / 2, -F * B], [0, F, H / 2, 0], [0, 0, 1, 0]])
+
+
+def _wall_pair(depth: float, seed: int = 0):
+    """A textured fronto-parallel wall filling the view at ``depth``: the right image is the left
+    one moved f b / depth columns left (an integer here)."""
+    d = F * B / depth
+    assert d == int(d)
+    d = int(d)
+    rng = np.random.default_rng(seed)
+    tex = torch.from_numpy(rng.normal(0, 40, (3, H // 4, (W + d) // 4 + 1))).float()
+    tex = torch.nn.functional.interpolate(tex[None], scale_factor=4, mode="bilinear", align_corners=False)[0]
+    left = tex[:, :H, :W].contiguous()
+    right = tex[:, :H, d: d + W].contiguous()  # right(u) = left(u + d): the wall point of left column u
+    return left, right
+
+
+@pytest.mark.parametrize("shift", [-1.5, -1.0, 0.0, 0.7, 1.5])
+def test_a_box_slid_off_a_wall_comes_back(shift):
+    # the box's near face (ry = 0: the width along z, so the face z - w/2) lies on the wall
+    wall = 12.5  # disparity 20 px
+    left, right = _wall_pair(wall)
+    truth = np.array([[0.3, 1.0, wall + 0.8, 1.5, 1.6, 4.0, 0.0]])
+    box = slide_along_ray(truth, P2, shift)
+    res = align_depth(box, left, right, P2, P3, (W, H))
+    assert res.moved[0]
+    assert res.boxes[0, 2] == pytest.approx(truth[0, 2], abs=0.05)
+    assert res.dz[0] == pytest.approx(-shift, abs=0.05)
+    # only the depth along the left ray changed: the bottom centre projects to the same pixel
+    assert np.allclose(project_points(res.boxes[:, :3], P2), project_points(box[:, :3], P2), atol=1e-6)
+    assert np.array_equal(res.boxes[:, 3:], box[:, 3:])
+    # the cost curve has its minimum at the true depth
+    k = int(np.argmin(res.cost[0]))
+    assert abs(res.shifts[0, k] + shift) <= res.shifts[0, 1] - res.shifts[0, 0] + 1e-9
+
+
+def test_no_texture_no_move():
+    left = torch.full((3, H, W), 10.0)
+    box = np.array([[0.3, 1.0, 13.3, 1.5, 1.6, 4.0, 0.0]])
+    res = align_depth(box, left, left.clone(), P2, P3, (W, H))
+    assert not res.moved[0] and res.dz[0] == 0.0
+    assert np.array_equal(res.boxes, box)
+
+
+def test_boxes_off_the_image_or_none():
+    left, right = _wall_pair(12.5)
+    behind = np.array([[0.0, 1.0, -5.0, 1.5, 1.6, 4.0, 0.0], [40.0, 1.0, 10.0, 1.5, 1.6, 4.0, 0.0]])
+    res = align_depth(behind, left, right, P2, P3, (W, H))
+    assert not res.moved.any() and np.array_equal(res.boxes, behind)
+    assert np.isnan(res.cost).all()
+    none = align_depth(np.zeros((0, 7)), left, right, P2, P3, (W, H))
+    assert none.boxes.shape == (0, 7) and none.moved.shape == (0,)
+
+
+# ---------------------------------------------------------------------- rendered synthetic cars
+
+def test_rendered_cars_slid_1m_come_back_within_a_few_decimetres():
+    cfg = make_config("cpu").model  # 832x256 inputs
+    boxes = np.array([[-3.0, 0, 12.0, 1.5, 1.6, 3.9, 0.4], [2.5, 0, 20.0, 1.55, 1.7, 4.2, -1.3],
+                      [5.0, 0, 28.0, 1.45, 1.6, 3.8, 1.0]])
+    scene = make_scene(["Car"] * 3, boxes, place_on_plane=True, seed=4)
+    fr = render_scene(scene, 1242, 375)
+    left, right = preprocess(fr.left.image, cfg), preprocess(fr.right.image, cfg)
+    truth = np.stack([o.box for o in scene.objects])
+    size = (1242, 375)
+    errs = []
+    for shift in (-1.0, 1.0):
+        res = align_depth(slide_along_ray(truth, fr.calib["P2"], shift), left, right, fr.calib["P2"],
+                          fr.calib["P3"], size)
+        errs.append(np.abs(res.boxes[:, 2] - truth[:, 2]))
+    errs = np.concatenate(errs)
+    assert np.median(errs) < 0.3 and errs.max() < 0.8  # from 1.0 m
+
+
+def test_a_rendered_car_given_the_wrong_heading_turns_back():
+    cfg = make_config("cpu").model
+    boxes = np.array([[-2.5, 0, 9.0, 1.5, 1.6, 3.9, 0.5], [3.0, 0, 12.0, 1.5, 1.7, 4.2, -1.0]])
+    scene = make_scene(["Car"] * 2, boxes, place_on_plane=True, seed=5)
+    fr = render_scene(scene, 1242, 375)
+    left, right = preprocess(fr.left.image, cfg), preprocess(fr.right.image, cfg)
+    truth = np.stack([o.box for o in scene.objects])
+    wrong = truth.copy()
+    wrong[:, 6] += np.pi / 2  # the length axis where the width is
+    wrong = slide_along_ray(wrong, fr.calib["P2"], 0.7)
+
+    def axis_error(a, b):  # degrees between heading axes (a box turned by 180 looks the same)
+        return np.degrees(np.abs((a - b + np.pi / 2) % np.pi - np.pi / 2))
+
+    kept = align_depth(wrong, left, right, fr.calib["P2"], fr.calib["P3"], (1242, 375))
+    assert np.array_equal(kept.boxes[:, 6], wrong[:, 6])  # yaws=0: the heading is never touched
+    res = align_depth(wrong, left, right, fr.calib["P2"], fr.calib["P3"], (1242, 375), yaws=8, yaw_gain=0.1)
+    assert (axis_error(res.boxes[:, 6], truth[:, 6]) < 15).all()  # from 90 degrees
+    assert np.abs(res.boxes[:, 2] - truth[:, 2]).max() < 0.4
+    assert (res.boxes[:, 6] >= -np.pi).all() and (res.boxes[:, 6] < np.pi).all()
+    # a heading that is right stays
+    same = align_depth(truth, left, right, fr.calib["P2"], fr.calib["P3"], (1242, 375), yaws=8, yaw_gain=0.1)
+    assert np.array_equal(same.boxes[:, 6], truth[:, 6])
+
+
+# ---------------------------------------------------------------------- in the detector
+
+def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
+    from tlnet.data.dataset import KittiDataset
+
+    frame = KittiDataset(scene, "train", stereo=True)[0]
+    calls = []
+
+    def fake_align(self, boxes, inp):  # a known move: 1 m deeper along the left ray
+        calls.append(len(boxes))
+        return type("R", (), {"boxes": slide_along_ray(boxes, inp.P2, 1.0)})()
+
+    monkeypatch.setattr(TLNet, "align", fake_align)
+    for mode in ("stereo", "mono"):
+        torch.manual_seed(0)
+        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)
+        model = TLNet(cfg.model).eval()
+        inp = make_input(frame, cfg.model)
+        plain = model.predict(inp)
+        model.cfg.stereo_align = True
+        aligned = model.predict(inp)
+        assert len(plain["boxes"]) > 0
+        assert np.array_equal(plain["scores"], aligned["scores"])
+        if mode == "mono":  # nothing to align with
+            assert np.array_equal(plain["boxes"], aligned["boxes"])
+            continue
+        assert calls == [len(plain["boxes"])]
+        assert np.allclose(aligned["boxes"], slide_along_ray(plain["boxes"], frame.P2, 1.0), equal_nan=True)
+    assert len(calls) == 1
+
+
+def test_detector_align_uses_the_input_pair_and_config():
+    cfg = make_config("cpu", ["model.align_steps=21", "model.align_range=1.5"], mode="stereo").model
+    boxes = np.array([[-3.0, 0, 12.0, 1.5, 1.6, 3.9, 0.4], [2.5, 0, 20.0, 1.55, 1.7, 4.2, -1.3]])
+    scene = make_scene(["Car"] * 2, boxes, place_on_plane=True, seed=4)
+    fr = render_scene(scene, 1242, 375)
+    truth = np.stack([o.box for o in scene.objects])
+    images = torch.stack([preprocess(fr.left.image, cfg), preprocess(fr.right.image, cfg)])
+    from tlnet.model.inputs import FrameInput
+
+    inp = FrameInput(images, fr.calib["P2"], fr.calib["P3"], (1242, 375), scene.plane, truth, np.zeros((2, 4)))
+    model = TLNet(cfg)
+    res = model.align(slide_along_ray(truth, fr.calib["P2"], 0.8), inp)
+    assert res.shifts.shape == (2, 21)
+    assert res.shifts[0, -1] == pytest.approx(1.5)  # max(1.5, 0.1 * 12.8)
+    assert res.shifts[1, -1] == pytest.approx(0.1 * 20.8)
+    assert np.abs(res.boxes[:, 2] - truth[:, 2]).max() < 0.4
+
+
+def test_config_keys():
+    cfg = make_config("cpu", ["model.stereo_align=true", "model.align_steps=21"])
+    assert cfg.model.stereo_align is True and cfg.model.align_steps == 21
+    assert make_config("paper").model.stereo_align is False
+    with pytest.raises(TLNetError, match="model.align_steps"):
+        make_config("cpu", ["model.align_steps=2"])
+    from tlnet.config import check_inference_overrides
+
+    check_inference_overrides(["model.stereo_align=false", "model.align_range=3"])  # no error
