@@ -59,3 +59,16 @@ def test_experiments_class_table_reads_each_class_at_its_kitti_threshold():
     assert lines[3] == "| three | Car @ 0.5 |  | 30.00 / 31.00 | 40.00 / 41.00 |"
     assert lines[4] == "| three | Pedestrian @ 0.5 | 461 | 5.00 / 6.00 | 7.00 / 8.00 |"
     assert len(lines) == 5  # no Cyclist in this result
+
+
+def test_stereo_align_benchmark_heading_error_and_disturbance():
+    bench = _load("stereo_align")
+    # axes: 170 and -10 degrees are the same axis; 90 apart is the largest error
+    assert bench.axis_error(np.radians(170), np.radians(-10)) == pytest.approx(0.0, abs=1e-9)
+    assert bench.axis_error(np.radians(100), np.radians(10)) == pytest.approx(90.0)
+    assert bench.axis_error(np.radians(30), np.radians(-15)) == pytest.approx(45.0)
+    boxes = np.tile([1.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.3], (2000, 1))
+    noisy = bench.disturb(boxes, 1.0, np.random.default_rng(0))
+    assert np.std(noisy[:, 0]) == pytest.approx(0.3, rel=0.1) and np.std(noisy[:, 6]) == pytest.approx(0.2, rel=0.1)
+    assert np.std(np.log(noisy[:, 5] / 3.9)) == pytest.approx(0.1, rel=0.1)
+    assert np.array_equal(noisy[:, [1, 2]], boxes[:, [1, 2]])  # depth and height untouched

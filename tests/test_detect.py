@@ -67,6 +67,27 @@ def test_detect_precision_reaches_the_model(scene, checkpoints, tmp_path, monkey
     assert [m.precision for m, _ in seen] == ["fp32", "bf16" if supported("bf16", "cpu") else "fp32"]
 
 
+def test_detect_set_reaches_the_model_and_refuses_training_keys(scene, checkpoints, tmp_path, monkeypatch,  # noqa: F811
+                                                                capsys):
+    import tlnet.inference as inference
+
+    seen = []
+    load = inference.load_model
+    monkeypatch.setattr(inference, "load_model", lambda *a, **k: seen.append(load(*a, **k)) or seen[-1])
+    assert main(["detect"] + _pair(scene) + ["--checkpoint", str(checkpoints["stereo"]), "--set",
+                                             "model.stereo_align=true", "--set", "model.align_yaws=4",
+                                             "--out", str(tmp_path / "a")]) == 0
+    cfg = seen[0][1].model
+    assert cfg.stereo_align is True and cfg.align_yaws == 4
+    _check_result(tmp_path / "a" / "000000.txt")
+    # a setting the weights depend on is refused before anything is loaded or written
+    assert main(["detect"] + _pair(scene) + ["--checkpoint", str(checkpoints["stereo"]), "--set",
+                                             "model.widths=8,8,8,8,8", "--out", str(tmp_path / "b")]) != 0
+    err = capsys.readouterr().err
+    assert "model.widths" in err and "cannot change at inference" in err and len(seen) == 1
+    assert not (tmp_path / "b").exists()
+
+
 def test_detect_bad_inputs_give_one_line(scene, checkpoints, tmp_path, capsys):  # noqa: F811
     stereo = ["--checkpoint", str(checkpoints["stereo"]), "--out", str(tmp_path / "o")]
     # stereo checkpoint without --right
@@ -113,6 +134,10 @@ def test_detect_runs_on_real_kitti_000107(kitti_samples, checkpoints, tmp_path):
     assert main(["detect"] + args + ["--checkpoint", str(checkpoints["stereo"]), "--out", str(tmp_path)]) == 0
     _check_result(tmp_path / "000107.txt")
     assert (tmp_path / "000107.png").stat().st_size > 10_000
+    # and with the stereo depth alignment on the real pair
+    assert main(["detect"] + args + ["--checkpoint", str(checkpoints["stereo"]), "--set", "model.stereo_align=true",
+                                     "--out", str(tmp_path / "aligned")]) == 0
+    _check_result(tmp_path / "aligned" / "000107.txt")
 
 
 # ------------------------------------------------------------------ known answers

@@ -25,6 +25,9 @@ def register(sub) -> None:
     p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default=None,
                    help="numeric precision of the network (default: the checkpoint's train.precision; fp32 where "
                         "the device has no fast path for it)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="model.KEY=VALUE",
+                   help="change an inference-only setting of the checkpoint, e.g. model.stereo_align=true "
+                        "(the stereo depth alignment); repeatable")
     p.set_defaults(func=run)
 
 
@@ -47,6 +50,9 @@ def run(args) -> int:
     name = Path(args.left).stem
     # before importing torch and loading the model: a refusal costs nothing and writes nothing
     _check_out(out, name, args.force)
+    from ..config import check_inference_overrides
+
+    check_inference_overrides(args.overrides)
 
     from ..data.dataset import Frame
     from ..data.kitti import Objects, load_image, read_calib, read_plane, write_labels
@@ -61,7 +67,8 @@ def run(args) -> int:
         if ckpt is None:
             raise TLNetError("no --checkpoint given and no demo model found; run `tlnet demo` first "
                              "(it trains one in a few minutes) or pass --checkpoint RUN/final.pt")
-    model, cfg = load_model(ckpt, args.device, [f"train.precision={args.precision}"] if args.precision else ())
+    overrides = list(args.overrides) + ([f"train.precision={args.precision}"] if args.precision else [])
+    model, cfg = load_model(ckpt, args.device, overrides)
     calib = read_calib(args.calib)
     left = load_image(args.left)
     right = P3 = None
