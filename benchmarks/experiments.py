@@ -130,16 +130,20 @@ def main() -> None:
     runs = [(name, seed) for seed in seeds for name in args.rows.split(",")]  # every row's seed 0 first
     # a derived row needs its source row's checkpoint: the source row runs (and is reported) first
     for name, seed in list(runs):
-        if name in DERIVED and (DERIVED[name][0], seed) not in runs:
-            runs.insert(runs.index((name, seed)), (DERIVED[name][0], seed))
+        if name in DERIVED:
+            source = (DERIVED[name][0], seed)
+            if source in runs:
+                runs.remove(source)
+            runs.insert(runs.index((name, seed)), source)
     for name, seed in runs:
         key = name if seed is None else f"{name}_s{seed}"
         run_dir = out / key
         ckpt, ev = run_dir / "final.pt", run_dir / "eval.json"
         if name in DERIVED:
             source, settings = DERIVED[name]
-            if not ev.exists():
-                src = out / (source if seed is None else f"{source}_s{seed}") / "final.pt"
+            src = out / (source if seed is None else f"{source}_s{seed}") / "final.pt"
+            # redone when the source was trained again since
+            if not ev.exists() or ev.stat().st_mtime < src.stat().st_mtime:
                 t_infer = run(tlnet + ["infer", "--checkpoint", str(src), "--data", args.data, "--split",
                                        args.val_split, "--out", str(run_dir / "results"), "--no-progress", "--force"]
                               + sum((["--set", s] for s in settings), []))

@@ -41,6 +41,22 @@ def test_ray_box_depth_by_hand():
     assert ray_box_depth(np.zeros(3), dirs[:, :1], two)[0, :, 0] == pytest.approx([9.0, 14.0])
 
 
+def test_input_projection_matches_the_resize_of_the_images():
+    # an image whose colours are its own pixel coordinates, resized as the network's inputs are:
+    # sampled at a point's input projection it gives back the point's original pixel
+    size, inp = (1242, 375), (832, 256)
+    u, v = np.meshgrid(np.arange(size[0], dtype=np.float32), np.arange(size[1], dtype=np.float32))
+    ramp = torch.from_numpy(np.stack([u, v, u * 0]))[None]
+    small = torch.nn.functional.interpolate(ramp, size=(inp[1], inp[0]), mode="bilinear", align_corners=False,
+                                            antialias=True)[0]
+    P = np.array([[700.0, 0, 600, 40], [0, 700, 180, 0.2], [0, 0, 1, 0.003]])
+    pts = np.array([[1.0, 1.5, 12.0], [-4.0, 0.5, 30.0], [6.0, -0.5, 20.0]])
+    from tlnet.model.alignment import _sample
+
+    got = _sample(small, project_points(pts, input_projection(P, size, inp)))[:2].T.numpy()
+    assert np.allclose(got, project_points(pts, P), atol=0.05)
+
+
 def test_input_projection_keeps_pixel_centres():
     P = np.array([[700.0, 0, 600, 40], [0, 700, 180, 0.2], [0, 0, 1, 0.003]])
     pts = np.array([[1.0, 1.5, 12.0], [-4.0, 0.5, 30.0]])
@@ -72,7 +88,7 @@ def _wall_pair(depth: float, seed: int = 0):
     return left, right
 
 
-@pytest.mark.parametrize("shift", [-1.5, -1.0, 0.0, 0.7, 1.5])
+@pytest.mark.parametrize("shift", [-1.5, -1.0, 0.0, 0.7, 1.5, 3.0])
 def test_a_box_slid_off_a_wall_comes_back(shift):
     # the box's near face (ry = 0: the width along z, so the face z - w/2) lies on the wall
     wall = 12.5  # disparity 20 px
@@ -86,9 +102,11 @@ def test_a_box_slid_off_a_wall_comes_back(shift):
     # only the depth along the left ray changed: the bottom centre projects to the same pixel
     assert np.allclose(project_points(res.boxes[:, :3], P2), project_points(box[:, :3], P2), atol=1e-6)
     assert np.array_equal(res.boxes[:, 3:], box[:, 3:])
-    # the cost curve has its minimum at the true depth
+    # the cost curve has its minimum at the true depth (3 m is beyond the first span of +-2 m:
+    # its minimum lies at the end, and the search goes on around there)
     k = int(np.argmin(res.cost[0]))
     assert abs(res.shifts[0, k] + shift) <= res.shifts[0, 1] - res.shifts[0, 0] + 1e-9
+    assert 0 < k < res.cost.shape[1] - 1
 
 
 def test_no_texture_no_move():
@@ -162,14 +180,14 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
     frame = KittiDataset(scene, "train", stereo=True)[0]
     calls = []
 
-    def fake_align(self, boxes, inp):  # a known move: 1 m deeper along the left ray
+    def fake_align(self, boxes, inp):  # a known move: 1 m deeper along the left ray, every box fully confirmed
         calls.append(len(boxes))
-        return type("R", (), {"boxes": slide_along_ray(boxes, inp.P2, 1.0)})()
+        return type("R", (), {"boxes": slide_along_ray(boxes, inp.P2, 1.0), "contrast": np.ones(len(boxes))})()
 
     monkeypatch.setattr(TLNet, "align", fake_align)
     for mode in ("stereo", "mono"):
         torch.manual_seed(0)
-        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)
+        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align_rescore on: contrast 1 keeps scores
         model = TLNet(cfg.model).eval()
         inp = make_input(frame, cfg.model)
         plain = model.predict(inp)
@@ -183,6 +201,31 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
         assert calls == [len(plain["boxes"])]
         assert np.allclose(aligned["boxes"], slide_along_ray(plain["boxes"], frame.P2, 1.0), equal_nan=True)
     assert len(calls) == 1
+
+
+def test_rescoring_multiplies_by_the_contrast_and_reorders(scene, monkeypatch):
+    from tlnet.data.dataset import KittiDataset
+
+    frame = KittiDataset(scene, "train", stereo=True)[0]
+    torch.manual_seed(0)
+    model = TLNet(make_config("tiny", ["model.score_threshold=0.0"], mode="stereo").model).eval()
+    inp = make_input(frame, model.cfg)
+    plain = model.predict(inp)
+    n = len(plain["boxes"])
+    assert n >= 3
+    contrast = np.linspace(0.0, 0.5, n)  # the best box gets none: it ends last (times 1e-3)
+    monkeypatch.setattr(TLNet, "align", lambda self, boxes, inp: type("R", (), {"boxes": boxes.copy(),
+                                                                               "contrast": contrast})())
+    model.cfg.stereo_align = True
+    model.cfg.align_nms_iou = 1.0  # no second NMS here (tested below)
+    out = model.predict(inp)
+    expect = plain["scores"] * np.maximum(contrast, 1e-3)
+    order = np.argsort(-expect, kind="stable")
+    assert np.allclose(out["scores"], expect[order])
+    assert np.array_equal(out["boxes"], plain["boxes"][order])
+    assert np.array_equal(out["boxes"][-1], plain["boxes"][0])
+    model.cfg.align_rescore = False
+    assert np.array_equal(model.predict(inp)["scores"], plain["scores"])
 
 
 def test_detector_align_uses_the_input_pair_and_config():
@@ -212,3 +255,29 @@ def test_config_keys():
     from tlnet.config import check_inference_overrides
 
     check_inference_overrides(["model.stereo_align=false", "model.align_range=3"])  # no error
+
+
+def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
+    from tlnet.data.dataset import KittiDataset
+    from tlnet.model.postprocess import class_nms
+
+    # by hand: two cars on one spot (BEV IoU 1) and one 10 m away; per class
+    car = [0.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.0]
+    boxes = np.array([car, car, [10.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.0], car])
+    scores, labels = np.array([0.5, 0.9, 0.7, 0.8]), np.array([0, 0, 0, 1])
+    assert list(class_nms(boxes, scores, labels, 0.5)) == [1, 3, 2]  # box 0 under box 1; box 3 is another class
+    assert list(class_nms(boxes, scores, labels, 1.0)) == [1, 3, 2, 0]
+    # in the detector: every detection moved onto the first one's place
+    frame = KittiDataset(scene, "train", stereo=True)[0]
+    torch.manual_seed(0)
+    model = TLNet(make_config("tiny", ["model.score_threshold=0.0"], mode="stereo").model).eval()
+    inp = make_input(frame, model.cfg)
+    plain = model.predict(inp)
+    assert len(plain["boxes"]) >= 2
+    monkeypatch.setattr(TLNet, "align", lambda self, b, inp: type("R", (), {
+        "boxes": np.repeat(b[:1], len(b), axis=0), "contrast": np.ones(len(b))})())
+    model.cfg.stereo_align = True
+    out = model.predict(inp)
+    assert len(out["boxes"]) == 1 and out["scores"][0] == plain["scores"][0]
+    model.cfg.align_nms_iou = 1.0
+    assert len(model.predict(inp)["boxes"]) == len(plain["boxes"])

@@ -79,16 +79,23 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3
         assert (out / mode / "final.pt").exists()
         assert_learned(out / mode, out / "data")
-    # the stereo model once more with the depth alignment: the same detections, moved along the left
-    # ray and perhaps turned (sizes and scores as they were)
+    # the stereo model once more with the depth alignment: each of its detections is one of the
+    # stereo model's, slid along the left ray (its bottom centre projects to the same left pixel),
+    # perhaps turned, with its size and a score no higher (rescored by the alignment's contrast)
     assert "| stereo_align |" in report and "| stereo_align |" in printed
     align = json.loads((out / "stereo_align" / "eval.json").read_text())
     assert align["meta"]["frames"] == 3
+    from tlnet.data.kitti import read_calib
+
     for fid in KittiDataset(out / "data", "val").ids:
         plain = read_labels(out / "stereo" / "results" / f"{fid}.txt")
         moved = read_labels(out / "stereo_align" / "results" / f"{fid}.txt")
-        assert len(plain.boxes) == len(moved.boxes)
-        assert np.allclose(plain.score, moved.score) and np.allclose(plain.boxes[:, 3:6], moved.boxes[:, 3:6], atol=0.01)
+        assert len(moved.boxes) <= len(plain.boxes)
+        P2 = read_calib(out / "data" / "training" / "calib" / f"{fid}.txt").P2
+        uv_p, uv_m = project_points(plain.boxes[:, :3], P2), project_points(moved.boxes[:, :3], P2)
+        for b, uv, score in zip(moved.boxes, uv_m, moved.score):
+            same = (np.abs(plain.boxes[:, 3:6] - b[3:6]).max(1) < 0.011) & (np.abs(uv_p - uv).max(1) < 2.0)
+            assert same.any() and score <= plain.score[same].max() + 1e-4, (fid, b)
     pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
     assert any(p.endswith("_stereo_align.png") for p in pictures)
     assert any(p.endswith("_stereo.png") for p in pictures) and any(p.endswith("_mono.png") for p in pictures)

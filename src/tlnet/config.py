@@ -118,6 +118,13 @@ class ModelConfig:
     # turns only where that lowers the photometric cost by align_yaw_gain (a fraction)
     align_yaws: int = 8
     align_yaw_gain: float = 0.1
+    # each aligned box's score times its alignment contrast (how clearly the right image
+    # confirms the box at some depth: 0 where it cannot), so that boxes stereo cannot confirm
+    # rank lower
+    align_rescore: bool = True
+    # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
+    # one car found at different depths can meet where the car is
+    align_nms_iou: float = 0.5
 
 
 @dataclass
@@ -455,6 +462,8 @@ MODEL_RULES = {
     "align_steps": _integer(3),
     "align_yaws": _integer(0, " (0: the heading is kept)"),
     "align_yaw_gain": _between(0, 1),
+    "align_rescore": _FLAG,
+    "align_nms_iou": _IOU,
 }
 
 TRAIN_RULES = {
@@ -525,7 +534,8 @@ LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_m
 # ``tlnet infer --set`` may change on a trained checkpoint.
 INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
                   "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold", "stereo_align",
-                  "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain")
+                  "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
+                  "align_rescore", "align_nms_iou")
 # Run settings that inference honours too: the numeric precision and the memory layout.
 INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 

@@ -67,7 +67,8 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     for row, (mode, settings) in ROWS.items():
         row_dir = out / row
         ev = row_dir / "eval.json"
-        if not ev.exists():
+        # a row inferred from another mode's model is redone when that model was trained again
+        if not ev.exists() or ev.stat().st_mtime < (out / mode / "final.pt").stat().st_mtime:
             t = time.time()
             run_inference(out / mode / "final.pt", data, "val", row_dir / "results", progress=progress,
                           overwrite=True, overrides=settings)

@@ -21,13 +21,15 @@ depth change ``dz``:
    had at ``dz = 0`` plus ``dz``);
 3. the point is projected with P3 and the right image sampled there (bilinear);
 4. cost(dz) = mean over points of the absolute difference of the left and right values,
-   each view's mean over the points removed first (robust to a gain between the cameras),
+   each view's mean over the points removed first (robust to an offset between the cameras'
+   levels),
    truncated at ``truncate`` (an occluder or background pixel costs at most that).
 
 The candidates are ``steps`` depths evenly spread over +-max(``range_m``, ``range_frac`` * z),
 the minimum is refined by a parabola through its neighbours, and a box is moved only where
 the curve has a clear minimum (``min_contrast``: the minimum at least that fraction below the
-curve's median cost). Points outside the right image at any candidate are left out.
+curve's median cost, and not at an end of the span; a minimum at an end is searched once
+more over a span centred there). Points outside the right image at any candidate are left out.
 
 The heading (``yaws``): where the box's yaw is wrong, so is the depth profile of its surface,
 and the depth found is biased by up to half the difference of its length and width. So the
@@ -35,6 +37,13 @@ heading can be searched too: ``yaws`` headings over 180 degrees, each at a quart
 depth candidates, then finer turns; a box turns only where that lowers the cost by a clear
 fraction (``yaw_gain``), so a detector whose headings are right keeps them (measured:
 benchmarks/stereo_align.py, docs/results.md).
+
+In the detector (:meth:`tlnet.model.detector.TLNet.align`, after the refinement's NMS) each
+box's score is then multiplied by its contrast (``model.align_rescore``): a box the right
+image confirms clearly at some depth keeps its score, one it cannot confirm (background, a
+box without texture or off the right image) ranks lower. Boxes that meet after the move
+(two detections of one car found at different depths) go through a BEV NMS once more
+(``model.align_nms_iou``).
 
 Pixels: the images are the network's inputs (resized, mean-subtracted), so the projections
 are scaled to input pixels with pixel centres kept: ``u_in = (u + 0.5) * sx - 0.5``, the
@@ -55,14 +64,18 @@ from ..geometry import camera_center, project_box3d_to_2d, slide_along_ray, wrap
 @dataclass
 class AlignResult:
     """boxes: (N, 7) moved boxes; dz: (N,) depth change applied (0 where not moved);
-    moved: (N,) bool; shifts: (N, S) candidate depth changes; cost: (N, S) their costs
-    (NaN for a box without usable points)."""
+    moved: (N,) bool; shifts: (N, S) candidate depth changes of the last search (relative to
+    the box given, turned or not); cost: (N, S) their costs
+    (NaN for a box without usable points); contrast: (N,) how far the cost's minimum lies
+    below its median, as a fraction of the median (0 without a usable curve): how clearly
+    the right image confirms the box somewhere in depth."""
 
     boxes: np.ndarray
     dz: np.ndarray
     moved: np.ndarray
     shifts: np.ndarray
     cost: np.ndarray
+    contrast: np.ndarray
 
 
 def input_projection(P: np.ndarray, image_size, input_size) -> np.ndarray:
@@ -139,7 +152,7 @@ def _costs(cands: np.ndarray, fill_dz: np.ndarray, rays: dict, right: torch.Tens
         w = torch.as_tensor(use, dtype=torch.float32, device=lv.device)  # (N, M)
         count = w.sum(1)
         denom = count.clamp_min(1.0)
-        # each view's mean over the points removed: a gain between the cameras costs nothing
+        # each view's mean over the points removed: an offset between the cameras' exposures costs nothing
         lc = lv - (lv * w).sum(-1, keepdim=True) / denom[:, None]
         rc = rv - (rv * w[:, None]).sum(-1, keepdim=True) / denom[:, None, None]
         diff = (lc[:, :, None] - rc).abs().sum(0).clamp_max(truncate)  # (N, S, M)
@@ -148,8 +161,9 @@ def _costs(cands: np.ndarray, fill_dz: np.ndarray, rays: dict, right: torch.Tens
 
 
 def _best(cost: np.ndarray, shifts: np.ndarray, min_contrast: float) -> tuple:
-    """(N,) best shift (parabola through the minimum and its neighbours) and (N,) whether the
-    curve's minimum is clear, of costs (N, S) over evenly spaced shifts (N, S)."""
+    """(N,) best shift (parabola through the minimum and its neighbours), (N,) whether the
+    curve's minimum is clear (inside the span, ``min_contrast`` below the median) and (N,) the
+    contrast, of costs (N, S) over evenly spaced shifts (N, S)."""
     n, steps = cost.shape
     ok = np.isfinite(cost).all(axis=1)
     k = np.where(ok, np.argmin(np.where(ok[:, None], cost, 0.0), axis=1), 0)
@@ -165,8 +179,11 @@ def _best(cost: np.ndarray, shifts: np.ndarray, min_contrast: float) -> tuple:
     if ok.any():
         median[ok] = np.median(cost[ok], axis=1)
     with np.errstate(invalid="ignore"):
-        contrast = (median - cost[rows, k]) / np.maximum(median, 1e-9)
-    return best, ok & (contrast >= min_contrast)
+        contrast = np.where(ok, (median - cost[rows, k]) / np.maximum(median, 1e-9), 0.0)
+    # a minimum at either end of the span is no minimum: the cost may fall further outside it
+    # (align_depth then searches once more around that end)
+    inner = (k > 0) & (k < steps - 1)
+    return best, ok & inner & (contrast >= min_contrast), np.nan_to_num(contrast), ok & ~inner
 
 
 def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: np.ndarray, P3: np.ndarray,
@@ -186,14 +203,17 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     quarter of the depth candidates (a wrong heading biases the depth found with it). The
     returned cost and shifts are those of the last depth search.
     """
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)  # a copy: rows are replaced below
     n = len(boxes)
     h_in, w_in = left.shape[-2:]
     P2i, P3i = input_projection(P2, image_size, (w_in, h_in)), input_projection(P3, image_size, (w_in, h_in))
-    reach = np.maximum(range_m, range_frac * boxes[:, 2]) if n else np.zeros(0)
+    # never nearer than 30 % of the box's distance to the camera plane: a near car's nearest
+    # candidates would throw its points out of the right image (and the box onto the camera)
+    reach = np.minimum(np.maximum(range_m, range_frac * boxes[:, 2]), 0.3 * np.maximum(boxes[:, 2], 0.0)) \
+        if n else np.zeros(0)
     shifts = np.linspace(-1.0, 1.0, steps)[None] * reach[:, None]  # (N, S)
     if n == 0:
-        return AlignResult(boxes.copy(), np.zeros(0), np.zeros(0, bool), shifts, np.zeros((0, steps)))
+        return AlignResult(boxes.copy(), np.zeros(0), np.zeros(0, bool), shifts, np.zeros((0, steps)), np.zeros(0))
     gy, gx = grid
     fx = region[0] + (region[2] - region[0]) * (np.arange(gx) + 0.5) / gx
     fy = region[1] + (region[3] - region[1]) * (np.arange(gy) + 0.5) / gy
@@ -204,6 +224,7 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     def make_rays(base: np.ndarray) -> dict:
         """1-2. pixels of the lower, inner part of each box's left projection (input pixels),
         their rays from the left camera centre and their depths on the box."""
+        n = len(base)
         b2d = project_box3d_to_2d(base, P2i, (w_in, h_in))[0]
         bw, bh = b2d[:, 2] - b2d[:, 0], b2d[:, 3] - b2d[:, 1]
         u = b2d[:, 0, None, None] + bw[:, None, None] * fx[None, None, :]
@@ -215,21 +236,35 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
         return {"centre": centre, "dirs": dirs, "uv": uv, "hit0": np.isfinite(t0), "z0": centre[2] + t0 * dirs[..., 2],
                 "P3i": P3i, "lv": _sample(left, np.nan_to_num(uv))}
 
-    def depth_search(base: np.ndarray):
-        slid = slide_along_ray(np.repeat(base, steps, axis=0), P2, shifts.reshape(-1)).reshape(n, steps, 7)
-        cost, count = _costs(slid, shifts, make_rays(base), right, truncate)
+    def depth_search(base: np.ndarray, sh: np.ndarray):
+        """(dz, clear, cost, contrast, shifts searched) of boxes (B, 7) over shifts (B, S)."""
+        b = len(base)
+        slid = slide_along_ray(np.repeat(base, steps, axis=0), P2, sh.reshape(-1)).reshape(b, steps, 7)
+        cost, count = _costs(slid, sh, make_rays(base), right, truncate)
         cost[count < enough] = np.nan
-        best, clear = _best(cost, shifts, min_contrast)
-        return np.where(clear, best, 0.0), clear, cost
+        best, clear, contrast, edge = _best(cost, sh, min_contrast)
+        # a minimum at an end of the span: once more over a span centred on that end
+        e = np.flatnonzero(edge)
+        if len(e):
+            centre_dz = sh[e, 0] + (sh[e, -1] - sh[e, 0]) * (np.argmin(cost[e], axis=1) > 0)
+            sh2 = sh[e] + centre_dz[:, None]
+            slid = slide_along_ray(np.repeat(base[e], steps, axis=0), P2, sh2.reshape(-1)).reshape(len(e), steps, 7)
+            cost2, count2 = _costs(slid, sh2, make_rays(base[e]), right, truncate)
+            cost2[count2 < enough] = np.nan
+            best2, clear2, contrast2, _ = _best(cost2, sh2, min_contrast)
+            best[e], clear[e], contrast[e], cost[e] = best2, clear2, contrast2, cost2
+            sh = sh.copy()
+            sh[e] = sh2
+        return np.where(clear, best, 0.0), clear, cost, contrast, sh
 
     # 3-5. the depth with the lowest cost, where the minimum is clear
-    dz, moved, cost = depth_search(boxes)
+    dz, moved, cost, contrast, searched = depth_search(boxes, shifts)
     # headings, searched jointly with the depth: a coarse round over 180 degrees (every heading
     # at a coarse set of depths: a wrong heading biases the depth found with it), then a fine
     # one around the heading kept; always on the pixels of the detection as it was given
     rays = make_rays(boxes)
     step = np.pi / max(yaws, 1)
-    coarse = np.linspace(-1.0, 1.0, max(3, steps // 4))[None] * reach[:, None]  # (N, S')
+    coarse = np.linspace(-1.0, 1.0, 2 * (steps // 8) + 1)[None] * reach[:, None]  # (N, S'), S' odd: dz = 0 in it
     # (a fine turn gains less than a coarse one: a quarter of yaw_gain is asked of it)
     rounds = [(np.arange(yaws) * step, coarse, yaw_gain), (np.array([0.0, -1, 1, -0.5, 0.5]) * step, None, yaw_gain / 4),
               (np.array([0.0, -0.25, 0.25]) * step, None, yaw_gain / 4)] if yaws > 0 else []
@@ -253,13 +288,16 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
         turn = ok & (ycost[np.arange(n), j] <= (1.0 - gain) * ycost[:, 0])
         if not turn.any():
             continue
-        turned = boxes.copy()
-        turned[turn, 6] = wrap_angle(boxes[turn, 6] + turns[j[turn]])
-        dz2, moved2, cost2 = depth_search(turned)
-        keep = turn & moved2  # a new heading stays only with a clear depth
-        boxes = np.where(keep[:, None], turned, boxes)
-        dz, moved, cost = np.where(keep, dz2, dz), moved | keep, np.where(keep[:, None], cost2, cost)
+        # the depth again, for the turned boxes only; a new heading stays only with a clear depth
+        idx = np.flatnonzero(turn)
+        turned = boxes[idx].copy()
+        turned[:, 6] = wrap_angle(turned[:, 6] + turns[j[idx]])
+        dz2, clear2, cost2, contrast2, searched2 = depth_search(turned, shifts[idx])
+        idx, turned = idx[clear2], turned[clear2]
+        boxes[idx], dz[idx], moved[idx], cost[idx], contrast[idx] = turned, dz2[clear2], True, cost2[clear2], \
+            contrast2[clear2]
+        searched[idx] = searched2[clear2]
     out = boxes.copy()
     if moved.any():
         out[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
-    return AlignResult(out, dz, moved, shifts, cost)
+    return AlignResult(out, dz, moved, searched, cost, contrast)

@@ -48,7 +48,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample
-from .postprocess import class_rows, detections, nms_topk, proposals
+from .postprocess import class_nms, class_rows, detections, nms_topk, proposals
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -459,6 +459,12 @@ class TLNet(nn.Module):
             boxes, scores, labels = detections(props, cls, box, ori, cfg)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):
-                boxes = self.align(boxes, inp).boxes
+                aligned = self.align(boxes, inp)
+                boxes = aligned.boxes
+                if cfg.align_rescore:  # order kept among boxes without a usable curve (contrast 0)
+                    scores = scores * np.maximum(aligned.contrast, 1e-3)
+                order = class_nms(boxes, scores, labels, cfg.align_nms_iou) if cfg.align_nms_iou < 1 else \
+                    np.argsort(-scores, kind="stable")
+                boxes, scores, labels = boxes[order], scores[order], labels[order]
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
                 "proposals": props}

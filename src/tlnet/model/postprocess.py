@@ -94,3 +94,18 @@ def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: tor
         order = np.argsort(-scores, kind="stable")
         boxes, scores, labels = boxes[order], scores[order], labels[order]
     return boxes, scores, labels
+
+
+def class_nms(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou: float) -> np.ndarray:
+    """Indices of (N, 7) boxes kept by greedy BEV NMS (axis-aligned extents, as the final NMS
+    of :func:`detections`) at ``iou``, per class, best score first."""
+    if len(boxes) == 0:
+        return np.zeros(0, np.int64)
+    keep = []
+    for k in np.unique(labels):
+        rows = np.flatnonzero(labels == k)
+        extents = torch.from_numpy(bev_extents(to_axis_aligned(boxes[rows]))).float()
+        keep.append(rows[nms_topk(extents, torch.from_numpy(np.asarray(scores[rows], np.float64)), iou,
+                                  len(rows)).numpy()])
+    keep = np.concatenate(keep)
+    return keep[np.argsort(-np.asarray(scores)[keep], kind="stable")]
