@@ -281,3 +281,13 @@ def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
     assert len(out["boxes"]) == 1 and out["scores"][0] == plain["scores"][0]
     model.cfg.align_nms_iou = 1.0
     assert len(model.predict(inp)["boxes"]) == len(plain["boxes"])
+
+
+def test_the_flag_on_a_mono_checkpoint_says_it_does_nothing(scene, tmp_path, capsys):
+    from tlnet.inference import load_model
+    from tlnet.training import train
+
+    train(make_config("tiny", mode="mono"), scene, "train", tmp_path / "mono", progress=False)
+    capsys.readouterr()
+    model, cfg = load_model(tmp_path / "mono" / "final.pt", "cpu", ["model.stereo_align=true"])
+    assert "no effect on a mono checkpoint" in capsys.readouterr().err and not model.stereo

@@ -9,6 +9,7 @@ lies entirely outside the image are dropped (the devkit's rule for result files)
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -41,6 +42,9 @@ def load_model(checkpoint, device: str = "auto", overrides=()):
     state = load_checkpoint_file(checkpoint)
     cfg = checkpoint_config(state, checkpoint)
     apply_inference_overrides(cfg, overrides)
+    if cfg.model.stereo_align and cfg.model.mode != "stereo":
+        print("tlnet: model.stereo_align has no effect on a mono checkpoint (it needs the right image)",
+              file=sys.stderr)
     model = build_model(state, checkpoint, cfg)
     model.to(target).eval()
     model.set_precision(cfg.train.precision, cfg.train.channels_last)
