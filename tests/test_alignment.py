@@ -172,6 +172,25 @@ def test_a_rendered_car_given_the_wrong_heading_turns_back():
     assert np.array_equal(same.boxes[:, 6], truth[:, 6])
 
 
+def test_a_car_mostly_hidden_behind_another_is_not_pulled_onto_it_with_occlusion_on():
+    cfg = make_config("cpu").model
+    boxes = np.array([[0.5, 0, 6.0, 1.5, 1.6, 3.9, 0.0], [-0.3, 0, 9.5, 1.5, 1.7, 4.2, 0.0]])
+    scene = make_scene(["Car"] * 2, boxes, place_on_plane=True, seed=6)
+    fr = render_scene(scene, 1242, 375)
+    assert 0.1 < fr.visible_fraction[1] < 0.4  # the far car: a quarter visible
+    left, right = preprocess(fr.left.image, cfg), preprocess(fr.right.image, cfg)
+    truth = np.stack([o.box for o in scene.objects])
+    args = (left, right, fr.calib["P2"], fr.calib["P3"], (1242, 375))
+    pulled = align_depth(truth, *args, yaws=8, yaw_gain=0.1)
+    assert pulled.boxes[1, 2] < truth[1, 2] - 1.0  # the near car's pixels drew it more than a metre nearer
+    kept = align_depth(truth, *args, yaws=8, yaw_gain=0.1, occlusion=True)
+    assert abs(kept.boxes[1, 2] - truth[1, 2]) < 0.3 and abs(kept.boxes[0, 2] - truth[0, 2]) < 0.3
+    # a second guess at the same car (nearly the same image box) is no occluder: both find the car
+    twice = np.stack([truth[0], slide_along_ray(truth[:1], fr.calib["P2"], 0.8)[0]])
+    both = align_depth(twice, *args, occlusion=True)
+    assert np.abs(both.boxes[:, 2] - truth[0, 2]).max() < 0.3
+
+
 # ---------------------------------------------------------------------- in the detector
 
 def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):

@@ -125,6 +125,11 @@ class ModelConfig:
     # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
     # one car found at different depths can meet where the car is
     align_nms_iou: float = 0.5
+    # a box whose points see another detection more than a metre nearer first is searched again
+    # without those points (a car behind another is otherwise pulled onto it). Off: with the
+    # many false detections of the models trained here it cost 4 AP_3D@0.5 on the demo
+    # (docs/results.md); for a detector whose detections are mostly real
+    align_occlusion: bool = False
 
 
 @dataclass
@@ -464,6 +469,7 @@ MODEL_RULES = {
     "align_yaw_gain": _between(0, 1),
     "align_rescore": _FLAG,
     "align_nms_iou": _IOU,
+    "align_occlusion": _FLAG,
 }
 
 TRAIN_RULES = {
@@ -535,7 +541,7 @@ LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_m
 INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
                   "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold", "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
-                  "align_rescore", "align_nms_iou")
+                  "align_rescore", "align_nms_iou", "align_occlusion")
 # Run settings that inference honours too: the numeric precision and the memory layout.
 INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 

@@ -147,6 +147,8 @@ def _costs(cands: np.ndarray, fill_dz: np.ndarray, rays: dict, right: torch.Tens
         (uv_r[..., 1] >= 0) & (uv_r[..., 1] <= h_in - 1)
     # a point counts for every candidate or for none, so that the costs compare
     use = hit0 & inside.all(axis=1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w_in - 1)  # (N, M)
+    if rays.get("hidden") is not None:  # points another, nearer object covers
+        use &= ~rays["hidden"]
     with torch.no_grad():
         rv = _sample(right, np.nan_to_num(uv_r))  # (C, N, S, M)
         w = torch.as_tensor(use, dtype=torch.float32, device=lv.device)  # (N, M)
@@ -189,7 +191,7 @@ def _best(cost: np.ndarray, shifts: np.ndarray, min_contrast: float) -> tuple:
 def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: np.ndarray, P3: np.ndarray,
                 image_size, range_m: float = 2.0, range_frac: float = 0.1, steps: int = 41, grid=(8, 16),
                 region=(0.15, 0.5, 0.85, 0.95), truncate: float = 30.0, min_contrast: float = 0.05,
-                yaws: int = 0, yaw_gain: float = 0.03) -> AlignResult:
+                yaws: int = 0, yaw_gain: float = 0.03, occlusion: bool = False) -> AlignResult:
     """Stereo depth alignment of (N, 7) boxes (module docstring).
 
     left, right: (C, H_in, W_in) images of one frame (the network inputs); P2, P3: (3, 4)
@@ -202,8 +204,12 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     step (each asking a quarter of ``yaw_gain``). The coarse round tries each heading at a
     quarter of the depth candidates (a wrong heading biases the depth found with it). The
     returned cost and shifts are those of the last depth search.
+
+    ``occlusion``: afterwards, a box whose points (a tenth or more) see another detection
+    more than a metre nearer first has its depth searched again without those points.
     """
     boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)  # a copy: rows are replaced below
+    given = boxes.copy()
     n = len(boxes)
     h_in, w_in = left.shape[-2:]
     P2i, P3i = input_projection(P2, image_size, (w_in, h_in)), input_projection(P3, image_size, (w_in, h_in))
@@ -236,11 +242,14 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
         return {"centre": centre, "dirs": dirs, "uv": uv, "hit0": np.isfinite(t0), "z0": centre[2] + t0 * dirs[..., 2],
                 "P3i": P3i, "lv": _sample(left, np.nan_to_num(uv))}
 
-    def depth_search(base: np.ndarray, sh: np.ndarray):
-        """(dz, clear, cost, contrast, shifts searched) of boxes (B, 7) over shifts (B, S)."""
+    def depth_search(base: np.ndarray, sh: np.ndarray, hidden=None):
+        """(dz, clear, cost, contrast, shifts searched) of boxes (B, 7) over shifts (B, S);
+        ``hidden`` (B, M): points left out."""
         b = len(base)
         slid = slide_along_ray(np.repeat(base, steps, axis=0), P2, sh.reshape(-1)).reshape(b, steps, 7)
-        cost, count = _costs(slid, sh, make_rays(base), right, truncate)
+        rays_b = make_rays(base)
+        rays_b["hidden"] = hidden
+        cost, count = _costs(slid, sh, rays_b, right, truncate)
         cost[count < enough] = np.nan
         best, clear, contrast, edge = _best(cost, sh, min_contrast)
         # a minimum at an end of the span: once more over a span centred on that end
@@ -249,7 +258,9 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
             centre_dz = sh[e, 0] + (sh[e, -1] - sh[e, 0]) * (np.argmin(cost[e], axis=1) > 0)
             sh2 = sh[e] + centre_dz[:, None]
             slid = slide_along_ray(np.repeat(base[e], steps, axis=0), P2, sh2.reshape(-1)).reshape(len(e), steps, 7)
-            cost2, count2 = _costs(slid, sh2, make_rays(base[e]), right, truncate)
+            rays_e = make_rays(base[e])
+            rays_e["hidden"] = None if hidden is None else hidden[e]
+            cost2, count2 = _costs(slid, sh2, rays_e, right, truncate)
             cost2[count2 < enough] = np.nan
             best2, clear2, contrast2, _ = _best(cost2, sh2, min_contrast)
             best[e], clear[e], contrast[e], cost[e] = best2, clear2, contrast2, cost2
@@ -300,4 +311,40 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     out = boxes.copy()
     if moved.any():
         out[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
+    if occlusion and n > 1:
+        # 6. points whose ray meets another detection (at the depth just found for it) more than
+        # a metre before this box as it was given see that object, not this one: search the
+        # depth again without them. A detection covering nearly the same image box is taken
+        # for another guess at the same object, not an occluder.
+        hidden = _hidden(given, out, make_rays(boxes), centre, P2i, (w_in, h_in))
+        redo = np.flatnonzero(hidden.mean(axis=1) >= 0.1)
+        if len(redo):
+            dz2, clear2, cost2, contrast2, searched2 = depth_search(boxes[redo], shifts[redo], hidden[redo])
+            dz[redo], moved[redo], cost[redo], contrast[redo], searched[redo] = \
+                dz2, clear2, cost2, contrast2, searched2
+            out[redo] = boxes[redo]
+            back = redo[clear2]
+            out[back] = slide_along_ray(boxes[back], P2, dz[back])
     return AlignResult(out, dz, moved, searched, cost, contrast)
+
+
+def _hidden(given: np.ndarray, others: np.ndarray, rays: dict, centre: np.ndarray, P2i: np.ndarray, size,
+            margin: float = 1.0, same_iou: float = 0.5, chunk: int = 32) -> np.ndarray:
+    """(N, M) whether each ray of box i (of ``given``, the rays of ``rays``) first meets another
+    box j of ``others`` more than ``margin`` m before it meets given box i (j's left image box
+    overlapping i's by less than ``same_iou``: a near-copy of i is another guess at the same
+    object)."""
+    from ..geometry import iou_2d
+
+    n, dirs, boxes = len(given), rays["dirs"], others
+    overlap = iou_2d(project_box3d_to_2d(given, P2i, size)[0], project_box3d_to_2d(others, P2i, size)[0])
+    other = ~np.eye(n, dtype=bool) & (np.nan_to_num(overlap, nan=1.0) < same_iou)
+    own = ray_box_depth(centre, dirs, given)  # (N, M)
+    hidden = np.zeros(own.shape, bool)
+    for j0 in range(0, n, chunk):
+        js = np.arange(j0, min(n, j0 + chunk))
+        t = ray_box_depth(centre, dirs, np.broadcast_to(boxes[js][None], (n, len(js), 7)))  # (N, J, M)
+        with np.errstate(invalid="ignore"):
+            before = np.isfinite(t) & ~(t >= np.nan_to_num(own, nan=np.inf)[:, None] - margin)
+        hidden |= (before & other[:, js, None]).any(axis=1)
+    return hidden

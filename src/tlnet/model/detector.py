@@ -425,7 +425,8 @@ class TLNet(nn.Module):
         (:func:`tlnet.model.alignment.align_depth`, with the config's search span)."""
         cfg = self.cfg
         return align_depth(boxes, inp.images[0], inp.images[1], inp.P2, inp.P3, inp.image_size, cfg.align_range,
-                           cfg.align_range_frac, cfg.align_steps, yaws=cfg.align_yaws, yaw_gain=cfg.align_yaw_gain)
+                           cfg.align_range_frac, cfg.align_steps, yaws=cfg.align_yaws, yaw_gain=cfg.align_yaw_gain,
+                           occlusion=cfg.align_occlusion)
 
     @torch.no_grad()
     def detect(self, frames: list) -> list:
