@@ -92,6 +92,19 @@ def run(cmd: list) -> float:
     return time.time() - t
 
 
+def with_sources(runs: list) -> list:
+    """(row, seed) pairs with each derived row's source row just before it (moved there when
+    it is listed later, added when missing): the source's checkpoint must exist first."""
+    runs = list(runs)
+    for name, seed in list(runs):
+        if name in DERIVED:
+            source = (DERIVED[name][0], seed)
+            if source in runs:
+                runs.remove(source)
+            runs.insert(runs.index((name, seed)), source)
+    return runs
+
+
 def evaluate(tlnet: list, args, run_dir: Path, ev: Path) -> None:
     run(tlnet + ["eval", "--label-dir", str(Path(args.data) / "training" / "label_2"),
                  "--result-dir", str(run_dir / "results"),
@@ -128,13 +141,7 @@ def main() -> None:
     results, timing = {}, {}
     seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [None]
     runs = [(name, seed) for seed in seeds for name in args.rows.split(",")]  # every row's seed 0 first
-    # a derived row needs its source row's checkpoint: the source row runs (and is reported) first
-    for name, seed in list(runs):
-        if name in DERIVED:
-            source = (DERIVED[name][0], seed)
-            if source in runs:
-                runs.remove(source)
-            runs.insert(runs.index((name, seed)), source)
+    runs = with_sources(runs)
     for name, seed in runs:
         key = name if seed is None else f"{name}_s{seed}"
         run_dir = out / key

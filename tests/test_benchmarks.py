@@ -72,3 +72,13 @@ def test_stereo_align_benchmark_heading_error_and_disturbance():
     assert np.std(noisy[:, 0]) == pytest.approx(0.3, rel=0.1) and np.std(noisy[:, 6]) == pytest.approx(0.2, rel=0.1)
     assert np.std(np.log(noisy[:, 5] / 3.9)) == pytest.approx(0.1, rel=0.1)
     assert np.array_equal(noisy[:, [1, 2]], boxes[:, [1, 2]])  # depth and height untouched
+
+
+def test_experiments_run_a_derived_rows_source_first():
+    exp = _load("experiments")
+    assert exp.with_sources([("stereo_align", 0)]) == [("stereo", 0), ("stereo_align", 0)]
+    assert exp.with_sources([("stereo_align", 0), ("mono", 0), ("stereo", 0)]) == \
+        [("stereo", 0), ("stereo_align", 0), ("mono", 0)]
+    assert exp.with_sources([("stereo", 1), ("stereo_align", 1), ("stereo_align", 2)]) == \
+        [("stereo", 1), ("stereo_align", 1), ("stereo", 2), ("stereo_align", 2)]
+    assert exp.with_sources([("mono", None)]) == [("mono", None)]
