@@ -41,7 +41,7 @@ import torch
 from tlnet.atomic import atomic_path
 from tlnet.data.dataset import KittiDataset
 from tlnet.geometry import slide_along_ray
-from tlnet.evaluation.kitti import in_difficulty
+from tlnet.evaluation.kitti import objects_in_difficulty
 from tlnet.inference import load_model
 from tlnet.model.anchors import decode_refine
 from tlnet.model.coherence import coherence_scores
@@ -75,8 +75,7 @@ def main() -> None:
         for i in range(min(args.frames, len(ds))):
             frame = ds[i]
             cars = frame.labels.of_type("Car")
-            keep = in_difficulty(cars.box2d[:, 3] - cars.box2d[:, 1], cars.occluded, cars.truncated, "moderate")
-            keep &= cars.boxes[:, 2] < args.max_depth
+            keep = objects_in_difficulty(cars, "moderate") & (cars.boxes[:, 2] < args.max_depth)
             if not keep.any():
                 continue
             gt = cars.boxes[keep]

@@ -24,7 +24,8 @@ import numpy as np
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.demo import paper_tables
-from tlnet.evaluation import evaluate, in_difficulty
+from tlnet.evaluation import evaluate
+from tlnet.evaluation.kitti import objects_in_difficulty
 from tlnet.inference import load_model, predict_dataset
 from tlnet.atomic import atomic_write_text
 from tlnet.training import train
@@ -35,7 +36,7 @@ DEFAULTS = ["model.dropout=0.0", "train.flip=0.0", "train.stage_iters=100,200,30
 
 def moderate_count(objects, cls="Car") -> int:
     o = objects.of_type(cls)
-    return int(in_difficulty(o.box2d[:, 3] - o.box2d[:, 1], o.occluded, o.truncated, "moderate").sum())
+    return int(objects_in_difficulty(o, "moderate").sum())
 
 
 def main() -> None:

@@ -585,3 +585,14 @@ def test_format_table_layout():
     assert "AP|R11" in text and "100.00" in text and "not part of the official" in text
     block = text[text.index("AP_3D"):]
     assert block.index("IoU=0.3") < block.index("IoU=0.5") < block.index("IoU=0.7")  # loosest first, as the paper
+
+
+def test_objects_in_difficulty_reads_height_occlusion_and_truncation():
+    from tlnet.data.kitti import Objects
+    from tlnet.evaluation.kitti import objects_in_difficulty
+
+    # heights 30 / 30 / 20 px; occlusion 0 / 2 / 0 -> moderate: yes, no (occluded), no (too small)
+    o = Objects(types=["Car"] * 3, truncated=np.zeros(3), occluded=np.array([0, 2, 0]), alpha=np.zeros(3),
+                box2d=np.array([[0, 10, 50, 40], [0, 10, 50, 40], [0, 10, 50, 30]], float), boxes=np.zeros((3, 7)))
+    assert objects_in_difficulty(o, "moderate").tolist() == [True, False, False]
+    assert objects_in_difficulty(o, "hard").tolist() == [True, True, False]

@@ -61,6 +61,12 @@ def in_difficulty(height, occluded, truncated, level) -> np.ndarray:
     return ((np.asarray(occluded) <= MAX_OCCLUSION[k]) & (np.asarray(truncated) <= MAX_TRUNCATION[k])
             & (np.asarray(height) > MIN_HEIGHT[k]))
 
+def objects_in_difficulty(objects, level) -> np.ndarray:
+    """:func:`in_difficulty` of each object of an :class:`tlnet.data.kitti.Objects` (its 2D
+    box height, occlusion and truncation)."""
+    return in_difficulty(objects.box2d[:, 3] - objects.box2d[:, 1], objects.occluded, objects.truncated, level)
+
+
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 # GT types that are ignored (neither TP nor FN nor FP when detected) for a class.
 NEIGHBOURS = {"car": ("van",), "pedestrian": ("person_sitting",), "cyclist": ()}
