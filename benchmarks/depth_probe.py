@@ -92,8 +92,7 @@ def main() -> None:
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
                 logits, _ = model.run_head(model.rpn, model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()
-                refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation,
-                                        cfg.model.orientation_encoding)
+                refined = decode_refine(boxes, torch.cat([box, ori], 1).double().numpy(), cfg.model.orientation)
                 dz_after[k].append(np.abs(refined[:, 2] - gt[:, 2]))
                 if stereo:
                     dz_aligned[k].append(np.abs(model.align(refined, inp).boxes[:, 2] - gt[:, 2]))

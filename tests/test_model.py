@@ -12,10 +12,9 @@ from tlnet.data.kitti import read_labels
 from tlnet.geometry import alpha_from_ry, project_points
 from tlnet.model.anchors import (
     anchor_grid, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
-    heading_from_code, objectness_targets, to_axis_aligned,
+    objectness_targets, to_axis_aligned,
 )
 from tlnet.model.detector import TLNet, make_input
-from tlnet.model.losses import REFINE_DIR_WEIGHT, SMOOTH_L1_BETA, orientation_loss
 from tlnet.training import load_checkpoint_file, stage_of, train
 
 from conftest import CARS, P2_KITTI, write_two_car_scene
@@ -78,46 +77,13 @@ def test_encodings_round_trip():
     a_aa, g_aa = to_axis_aligned(anchors), to_axis_aligned(gt)
     np.testing.assert_allclose(decode_rpn(a_aa, encode_rpn(a_aa, g_aa)), g_aa, atol=1e-9)
     for orientation in ("local", "global"):
-        for encoding, width in (("vector", 8), ("axis", 9)):
-            t = encode_refine(anchors, gt, orientation, encoding)
-            assert t.shape == (30, width)
-            back = decode_refine(anchors, t, orientation, encoding)
-            np.testing.assert_allclose(back[:, :6], gt[:, :6], atol=1e-9)
-            np.testing.assert_allclose(np.cos(back[:, 6] - gt[:, 6]), 1.0, atol=1e-9)  # heading, no pi ambiguity
+        t = encode_refine(anchors, gt, orientation)
+        back = decode_refine(anchors, t, orientation)
+        np.testing.assert_allclose(back[:, :6], gt[:, :6], atol=1e-9)
+        np.testing.assert_allclose(np.cos(back[:, 6] - gt[:, 6]), 1.0, atol=1e-9)  # heading, no pi ambiguity
     # axis-aligned form: the longer side becomes the length, yaw 0 or 90 degrees
     box = from_axis_aligned(np.array([[0, 1, 10, 1.6, 1.5, 3.9]]))
     np.testing.assert_allclose(box, [[0, 1, 10, 1.5, 1.6, 3.9, math.pi / 2]])
-
-
-def test_axis_encoding_by_hand():
-    # alpha = 30 degrees and its opposite, 210: one axis (cos 60, sin 60), opposite directions
-    box = np.array([[0.0, 1.6, 20.0, 1.5, 1.6, 3.9, math.radians(30)]])
-    turned = box.copy()
-    turned[0, 6] = math.radians(210)
-    prop = box.copy()
-    prop[0, 6] = 0.0
-    a, b = encode_refine(prop, box, "local", "axis")[0], encode_refine(prop, turned, "local", "axis")[0]
-    np.testing.assert_allclose(a[6:], [0.5, math.sqrt(3) / 2, 1.0], atol=1e-12)  # sin 30 > 0
-    np.testing.assert_allclose(b[6:], [0.5, math.sqrt(3) / 2, 0.0], atol=1e-12)  # sin 210 < 0
-    # decoding: the axis angle a = atan2(s, c) / 2 in (-90, 90] or a + 180, by the logit's sign
-    codes = np.array([[1, 0, 2.0], [1, 0, -2.0], [-1, 0, 0.3], [-1, 0, -0.3], [0, 1, 5.0], [0, 1, -5.0], [0, -1, -1.0]])
-    np.testing.assert_allclose(np.degrees(heading_from_code(codes, "axis")), [0, -180, 90, -90, 45, -135, -45],
-                               atol=1e-9)
-    # the paper's vector: its own angle, whatever its length
-    np.testing.assert_allclose(np.degrees(heading_from_code(np.array([[0.0, -0.2], [-3.0, 3.0]]))), [-90, 135])
-
-
-def test_axis_loss_ignores_the_direction_in_its_axis_term():
-    # a prediction of the right axis but the wrong direction pays the direction term only;
-    # the paper's vector pays the full distance of two opposite vectors (2 + 2 - beta)
-    t = torch.tensor([[0.5, math.sqrt(3) / 2, 1.0]])
-    wrong_dir = torch.tensor([[0.5, math.sqrt(3) / 2, -20.0]])
-    loss = orientation_loss(wrong_dir, t, "axis")
-    assert abs(float(loss) - REFINE_DIR_WEIGHT * 20.0) < 1e-6  # BCE(logit -20, target 1) = 20 + log(1 + e^-20)
-    assert float(orientation_loss(torch.tensor([[0.5, math.sqrt(3) / 2, 20.0]]), t, "axis")) < 1e-8
-    vec_t, vec_p = torch.tensor([[math.cos(0.5), math.sin(0.5)]]), torch.tensor([[-math.cos(0.5), -math.sin(0.5)]])
-    expected = 2 * abs(math.cos(0.5)) + 2 * abs(math.sin(0.5)) - 2 * 0.5 * SMOOTH_L1_BETA
-    assert abs(float(orientation_loss(vec_p, vec_t, "vector")) - expected) < 1e-6
 
 
 def test_stage_schedule():
@@ -132,10 +98,7 @@ OFFICIAL = ["model.coherence=official", "model.fused_maps=official"]
 @pytest.mark.parametrize("mode,fusion,extra", [("mono", "reweight", []), ("stereo", "reweight", []),
                                               ("stereo", "reweight", OFFICIAL),
                                               ("stereo", "reweight", ["model.coherence_pool=2,3"]),
-                                              ("stereo", "concat", []), ("stereo", "add", []),
-                                              ("stereo", "reweight", ["model.orientation_encoding=axis"]),
-                                              ("mono", "reweight", ["model.orientation_encoding=axis",
-                                                                    "model.classes=Car,Pedestrian"])])
+                                              ("stereo", "concat", []), ("stereo", "add", [])])
 def test_shapes_through_every_stage(scene, mode, fusion, extra):
     cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}"] + extra, mode=mode).model
     model = TLNet(cfg)
@@ -147,8 +110,6 @@ def test_shapes_through_every_stage(scene, mode, fusion, extra):
     losses = model.forward_train(inp, 3, np.random.default_rng(0))
     assert set(losses) == {"objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori"}
     assert all(torch.isfinite(v) for v in losses.values())
-    ori_width = {"vector": 2, "axis": 3}[cfg.orientation_encoding]
-    assert model.refine.ori.out_features == ori_width * len(cfg.classes)
     sum(losses.values()).backward()
     first = model.backbone.blocks[0][0].weight.grad
     assert first is not None and first.abs().sum() > 0
@@ -169,10 +130,10 @@ def test_stereo_gradients_flow_through_both_images(scene):
     assert images.grad[0].abs().sum() > 0 and images.grad[1].abs().sum() > 0
 
 
-@pytest.mark.parametrize("mode,encoding", [("mono", "vector"), ("stereo", "vector"), ("stereo", "axis")])
-def test_few_iterations_lower_each_loss(scene, mode, encoding):
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_few_iterations_lower_each_loss(scene, mode):
     torch.manual_seed(0)
-    cfg = make_config("tiny", ["model.dropout=0", "train.lr=3e-3", f"model.orientation_encoding={encoding}"], mode=mode)
+    cfg = make_config("tiny", ["model.dropout=0", "train.lr=3e-3"], mode=mode)
     cfg.model.anchor_size = (1.5, 1.65, 4.0)
     model = TLNet(cfg.model)
     inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg.model)

@@ -108,8 +108,7 @@ def _stages(model, inp, proposals):
         anchors = model.select_anchors(prob, inp)
         rpn, _ = model.run_head(model.rpn, model.roi_features(model.rpn_map(feat), anchors, inp, "rpn"))
         cls, box, ori = model.run_head(model.refine, model.roi_features(feat, proposals, inp, "refine"))
-    boxes = decode_refine(proposals, torch.cat([box, ori], 1).double().numpy(), model.cfg.orientation,
-                          model.cfg.orientation_encoding)
+    boxes = decode_refine(proposals, torch.cat([box, ori], 1).double().numpy(), model.cfg.orientation)
     return prob, anchors, torch.softmax(rpn, 1)[:, 1].numpy(), boxes, torch.softmax(cls, 1)[:, 1].numpy()
 
 

@@ -92,10 +92,6 @@ class ModelConfig:
     refine_jitter_copies: int = 4
     refine_depth_jitter: float = 2.0
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
-    # "vector": the heading as (cos t, sin t) (paper); "axis" (beyond the paper): its axis as
-    # (cos 2t, sin 2t) and a front/back logit, so that a car whose two ends look alike still
-    # gets its axis (tlnet.model.anchors.encode_refine; docs/results.md, "Headings")
-    orientation_encoding: str = "vector"
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
     final_topk: int = 100
     score_threshold: float = 0.05
@@ -456,7 +452,6 @@ MODEL_RULES = {
     "refine_jitter_copies": _integer(0, " (0: none)"),
     "refine_depth_jitter": _non_negative(),
     "orientation": _one_of("local", "global"),
-    "orientation_encoding": _one_of("vector", "axis"),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),
     "score_threshold": _between(0, 1),

@@ -15,10 +15,6 @@ Two box encodings, each converted in one place here:
   proposal's (l, w) = (longer, shorter) BEV side, and an orientation vector
   ``(cos t, sin t)`` of t = alpha (``local``, the paper) or t = ry (``global``, the
   official code). The vector fixes the heading without the pi ambiguity of a box.
-  With ``orientation_encoding="axis"`` (beyond the paper) the heading is instead the
-  doubled-angle vector ``(cos 2t, sin 2t)`` of its axis and a direction logit (target:
-  ``sin t >= 0``): a car whose front and back look alike has one axis but two opposite
-  vectors, whose regression targets average to zero (docs/results.md, "Headings").
 """
 
 from __future__ import annotations
@@ -190,59 +186,31 @@ def orientation_angle(boxes: np.ndarray, orientation: str) -> np.ndarray:
     return wrap_angle(boxes[:, 6])
 
 
-# values of the orientation part of a refinement target / output, per encoding
-ORI_WIDTH = {"vector": 2, "axis": 3}
+def encode_refine(proposals: np.ndarray, gt: np.ndarray, orientation: str = "local") -> np.ndarray:
+    """(N, 8) refinement targets of boxes ``gt`` (N, 7) w.r.t. ``proposals`` (N, 7).
 
-
-def encode_refine(proposals: np.ndarray, gt: np.ndarray, orientation: str = "local",
-                  encoding: str = "vector") -> np.ndarray:
-    """(N, 6 + ORI_WIDTH[encoding]) refinement targets of boxes ``gt`` (N, 7) w.r.t.
-    ``proposals`` (N, 7).
-
-    Layout: (dx/ex, dy/h, dz/ez, log h ratio, log w ratio, log l ratio), with (ex, ez) the
-    proposal's BEV extents along x and z, then the heading t (alpha or ry, ``orientation``):
-    ``vector``: (cos t, sin t); ``axis``: (cos 2t, sin 2t, 1 if sin t >= 0 else 0).
+    Layout: (dx/ex, dy/h, dz/ez, log h ratio, log w ratio, log l ratio, cos t, sin t),
+    with (ex, ez) the proposal's BEV extents along x and z.
     """
     p_aa = to_axis_aligned(proposals)
     t = orientation_angle(gt, orientation)
-    if encoding == "vector":
-        ori = [np.cos(t), np.sin(t)]
-    elif encoding == "axis":
-        ori = [np.cos(2 * t), np.sin(2 * t), (np.sin(t) >= 0).astype(np.float64)]
-    else:
-        raise ValueError(f"unknown orientation encoding {encoding!r}")
     return np.stack([
         (gt[:, 0] - proposals[:, 0]) / p_aa[:, 3], (gt[:, 1] - proposals[:, 1]) / proposals[:, 3],
         (gt[:, 2] - proposals[:, 2]) / p_aa[:, 5],
         np.log(gt[:, 3] / proposals[:, 3]), np.log(gt[:, 4] / proposals[:, 4]), np.log(gt[:, 5] / proposals[:, 5]),
-        *ori,
+        np.cos(t), np.sin(t),
     ], axis=1)
 
 
-def heading_from_code(ori: np.ndarray, encoding: str = "vector") -> np.ndarray:
-    """(N,) angle t of (N, ORI_WIDTH[encoding]) orientation outputs. ``axis``: the axis
-    angle a = atan2(sin 2t, cos 2t) / 2, or a + pi, whichever has a sine of the sign the
-    direction logit (the third value) gives (positive: sin t >= 0)."""
-    ori = np.asarray(ori, dtype=np.float64)
-    if encoding == "vector":
-        return np.arctan2(ori[:, 1], ori[:, 0])
-    if encoding != "axis":
-        raise ValueError(f"unknown orientation encoding {encoding!r}")
-    a = 0.5 * np.arctan2(ori[:, 1], ori[:, 0])
-    return wrap_angle(np.where((np.sin(a) >= 0) == (ori[:, 2] > 0), a, a + np.pi))
-
-
-def decode_refine(proposals: np.ndarray, deltas: np.ndarray, orientation: str = "local",
-                  encoding: str = "vector") -> np.ndarray:
-    """Inverse of :func:`encode_refine`: (N, 7) boxes; the heading comes from the
-    orientation part (:func:`heading_from_code`; the direction value is read as a logit)."""
+def decode_refine(proposals: np.ndarray, deltas: np.ndarray, orientation: str = "local") -> np.ndarray:
+    """Inverse of :func:`encode_refine`: (N, 7) boxes; the heading comes from the vector."""
     p_aa = to_axis_aligned(proposals)
     d = np.asarray(deltas, dtype=np.float64)
     x = proposals[:, 0] + d[:, 0] * p_aa[:, 3]
     y = proposals[:, 1] + d[:, 1] * proposals[:, 3]
     z = proposals[:, 2] + d[:, 2] * p_aa[:, 5]
     sizes = proposals[:, 3:6] * np.exp(np.clip(d[:, 3:6], -2.0, 2.0))
-    t = heading_from_code(d[:, 6:], encoding)
+    t = np.arctan2(d[:, 7], d[:, 6])
     ry = t + np.arctan2(x, z) if orientation == "local" else t
     return np.concatenate([np.stack([x, y, z], axis=1), sizes, wrap_angle(ry)[:, None]], axis=1)
 

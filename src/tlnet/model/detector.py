@@ -39,13 +39,13 @@ from ..config import ModelConfig, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray
 from . import precision as amp
 from .alignment import align_depth
-from .anchors import ORI_WIDTH, anchor_grid, centre_cells, encode_refine, encode_rpn, frame_anchors, objectness_targets, \
+from .anchors import anchor_grid, centre_cells, encode_refine, encode_rpn, frame_anchors, objectness_targets, \
     to_axis_aligned
 from .backbone import VGGPyramid
 from .coherence import fuse, fused_channels
 from .heads import RefineHead, RPNHead
 from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
-from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, orientation_loss, smooth_l1
+from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample
 from .postprocess import class_nms, class_rows, detections, nms_topk, proposals
@@ -70,7 +70,7 @@ class TLNet(nn.Module):
         ref_c = fused_channels(cfg.pyramid_channels, cfg.fusion_refine) if self.stereo else cfg.pyramid_channels
         self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout)
         self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
-                                 cfg.refine_fc_layers, cfg.dropout, ORI_WIDTH[cfg.orientation_encoding])
+                                 cfg.refine_fc_layers, cfg.dropout)
         for m in (self.objectness, self.bottleneck[0]):
             nn.init.xavier_uniform_(m.weight)
             nn.init.zeros_(m.bias)
@@ -390,8 +390,7 @@ class TLNet(nn.Module):
             labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
             losses["refine_cls"] = balanced_ce(cls[: len(sel)], labels)
             if len(reg_boxes):
-                t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation,
-                                                   cfg.orientation_encoding)).float()
+                t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation)).float()
                 t = t.to(self.device)
                 # rows of x: the sampled positives first, the slid copies last; each row trains
                 # the deltas of its ground truth's class
@@ -399,9 +398,7 @@ class TLNet(nn.Module):
                 rows = rows.to(self.device)
                 row_cls = gt_labels[reg_gt]
                 losses["refine_box"] = REFINE_BOX_WEIGHT * smooth_l1(class_rows(box[rows], row_cls, 6), t[:, :6])
-                ori_w = ORI_WIDTH[cfg.orientation_encoding]
-                losses["refine_ori"] = REFINE_ORI_WEIGHT * orientation_loss(class_rows(ori[rows], row_cls, ori_w),
-                                                                            t[:, 6:], cfg.orientation_encoding)
+                losses["refine_ori"] = REFINE_ORI_WEIGHT * smooth_l1(class_rows(ori[rows], row_cls, 2), t[:, 6:])
             else:
                 losses.update(refine_box=zero, refine_ori=zero)
         return losses

@@ -32,18 +32,17 @@ class RPNHead(nn.Module):
 
 class RefineHead(nn.Module):
     """Class logits (background + C classes), box offsets (dC, dS: 6 per class) and
-    orientation (``ori_width`` per class: 2 for the paper's vector, 3 for the axis encoding
-    of :func:`tlnet.model.anchors.encode_refine`)."""
+    orientation vector (2 per class)."""
 
     def __init__(self, in_features: int, num_classes: int = 1, width: int = 2048, layers: int = 3,
-                 dropout: float = 0.5, ori_width: int = 2):
+                 dropout: float = 0.5):
         super().__init__()
         self.trunk = _mlp(in_features, width, layers, dropout)
         self.cls = nn.Linear(width, num_classes + 1)
-        # per class: (dC, dS) and the orientation of each class (one block of 6 and of
-        # ori_width values per class; one class keeps the single-class layout)
+        # per class: (dC, dS) and the orientation vector of each class (one block of 6 and 2
+        # values per class; one class keeps the single-class layout)
         self.box = nn.Linear(width, 6 * num_classes)
-        self.ori = nn.Linear(width, ori_width * num_classes)
+        self.ori = nn.Linear(width, 2 * num_classes)
         _init(self)
 
     def forward(self, x):

@@ -9,7 +9,7 @@ import torch
 from torchvision.ops import nms
 
 from ..config import ModelConfig
-from .anchors import ORI_WIDTH, bev_extents, decode_refine, decode_rpn, from_axis_aligned, to_axis_aligned
+from .anchors import bev_extents, decode_refine, decode_rpn, from_axis_aligned, to_axis_aligned
 
 
 def nms_topk(boxes: torch.Tensor, scores: torch.Tensor, iou: float, k: int) -> torch.Tensor:
@@ -81,9 +81,8 @@ def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: tor
     for k in range(n_cls):
         scores = probs[:, 1 + k].contiguous()
         rows = np.full(len(props), k)
-        ori_k = class_rows(ori, rows, ORI_WIDTH[cfg.orientation_encoding])
-        deltas = torch.cat([class_rows(box, rows, 6), ori_k], 1).double().cpu().numpy()
-        boxes = decode_refine(props, deltas, cfg.orientation, cfg.orientation_encoding)
+        deltas = torch.cat([class_rows(box, rows, 6), class_rows(ori, rows, 2)], 1).double().cpu().numpy()
+        boxes = decode_refine(props, deltas, cfg.orientation)
         keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
                         cfg.final_topk).numpy()
         keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
