@@ -4,10 +4,11 @@ Usage:
     python benchmarks/error_breakdown.py --data ROOT --results DIR [--split val] [--metric 3d --iou 0.5]
 
 Each detection is matched to the nearest ground-truth Car of its frame in bird's-eye view
-(centre distance < 2 m); for matched detections the yaw, the size, the depth or all of
-the box is replaced by the ground truth's, and the AP is recomputed (moderate, R11).
-The gain of each row tells which error costs most. Also prints median errors of the
-matched detections per depth range.
+(centre distance < 2 m); for matched detections the yaw, the size, the depth, the lateral
+position, the height, some of them together or all of the box is replaced by the ground
+truth's, and the AP is recomputed (moderate, R11). The gain of each row tells which error
+costs most. Also prints median errors of the matched detections per depth range, and how
+many headings are more than 30 degrees off.
 """
 
 from __future__ import annotations
@@ -22,7 +23,10 @@ from tlnet.data.kitti import read_labels
 from tlnet.evaluation import evaluate
 
 VARIANTS = {"as predicted": (), "true yaw": ("yaw",), "true size": ("size",), "true depth": ("z",),
-            "true yaw + size": ("yaw", "size"), "true box (score and recall only)": ("yaw", "size", "z", "xy")}
+            "true lateral (x)": ("x",), "true height (y)": ("y",), "true yaw + size": ("yaw", "size"),
+            "true yaw + depth": ("yaw", "z"), "true yaw + depth + size": ("yaw", "z", "size"),
+            "true box (score and recall only)": ("yaw", "size", "z", "x", "y")}
+FIELDS = {"x": [0], "y": [1], "z": [2], "size": [3, 4, 5], "yaw": [6]}  # columns of a (N, 7) box
 
 
 def _bev_distance(det, gt) -> np.ndarray:
@@ -34,6 +38,28 @@ def _nearest(det, gt):
     d = _bev_distance(det, gt)
     j = d.argmin(axis=1)
     return j, d[np.arange(len(det.boxes)), j] < 2.0
+
+
+def with_truth(gts: list, dets: list, fields) -> list:
+    """Copies of the detections of each frame whose matched ones (nearest ground-truth Car
+    within 2 m in BEV) take the ground truth's ``fields`` ("yaw", "size", "z", "x", "y")."""
+    fixed = []
+    for gt, det in zip(gts, dets):
+        det, cars = copy.deepcopy(det), gt.of_type("Car")
+        if len(det.boxes) and len(cars.boxes) and fields:
+            j, ok = _nearest(det, cars)
+            src = cars.boxes[j[ok]]
+            for name, cols in FIELDS.items():
+                if name in fields:
+                    det.boxes[np.ix_(ok, cols)] = src[:, cols]
+        fixed.append(det)
+    return fixed
+
+
+def breakdown(gts: list, dets: list, metric: str = "3d", iou: str = "0.5") -> dict:
+    """{variant: Car AP (moderate, R11)} of the detections with each VARIANTS' fields made true."""
+    return {name: evaluate(gts, with_truth(gts, dets, fields))["Car"][metric][iou]["R11"]["moderate"]
+            for name, fields in VARIANTS.items()}
 
 
 def main() -> None:
@@ -48,23 +74,7 @@ def main() -> None:
     gts = [ds.labels(fid) for fid in ds.ids]
     dets = [read_labels(f"{args.results}/{fid}.txt", require_score=True) for fid in ds.ids]
     print(f"AP_{args.metric.upper()}@{args.iou} moderate R11, {len(ds)} frames")
-    for name, fields in VARIANTS.items():
-        fixed = []
-        for gt, det in zip(gts, dets):
-            det, cars = copy.deepcopy(det), gt.of_type("Car")
-            if len(det.boxes) and len(cars.boxes) and fields:
-                j, ok = _nearest(det, cars)
-                src = cars.boxes[j[ok]]
-                if "yaw" in fields:
-                    det.boxes[ok, 6] = src[:, 6]
-                if "size" in fields:
-                    det.boxes[ok, 3:6] = src[:, 3:6]
-                if "z" in fields:
-                    det.boxes[ok, 2] = src[:, 2]
-                if "xy" in fields:
-                    det.boxes[ok, 0:2] = src[:, 0:2]
-            fixed.append(det)
-        ap_value = evaluate(gts, fixed)["Car"][args.metric][args.iou]["R11"]["moderate"]
+    for name, ap_value in breakdown(gts, dets, args.metric, args.iou).items():
         print(f"  {name:34s} {ap_value:6.2f}")
     rows = []
     for gt, det in zip(gts, dets):
@@ -86,6 +96,12 @@ def main() -> None:
             med = np.median(r[m, 1:], axis=0)
             print(f"  z {lo:2d}-{lo + 10:2d} m: n {m.sum():4d}  |dz| {med[0]:.2f}  |dx| {med[1]:.2f}  "
                   f"yaw {med[2]:5.1f}  |dl| {med[3]:.2f}")
+    if len(r):
+        # a heading drawn at random is off by more than 30 degrees (axis) two times in three
+        near = r[:, 0] < 30
+        share = [np.mean(r[m, 3] > 30) if m.any() else float("nan") for m in (near, ~near)]
+        print(f"  all: n {len(r)}  median yaw {np.median(r[:, 3]):.1f} deg; yaw-axis error > 30 deg: "
+              f"{share[0]:.2f} of cars within 30 m, {share[1]:.2f} beyond (random headings: 0.67)")
 
 
 if __name__ == "__main__":

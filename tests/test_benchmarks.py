@@ -82,3 +82,48 @@ def test_experiments_run_a_derived_rows_source_first():
     assert exp.with_sources([("stereo", 1), ("stereo_align", 1), ("stereo_align", 2)]) == \
         [("stereo", 1), ("stereo_align", 1), ("stereo", 2), ("stereo_align", 2)]
     assert exp.with_sources([("mono", None)]) == [("mono", None)]
+
+
+def test_error_breakdown_makes_each_field_true_on_its_own():
+    # 40 frames, one car each (KITTI's R11 needs some 40 ground truths for its full recall
+    # resolution): the 20 best-scored detections are turned 90 degrees, the other 20 are
+    # 1.5 m off sideways; either error alone fails IoU 0.5
+    import copy
+
+    from tlnet.data.kitti import Objects
+    from tlnet.evaluation import evaluate
+
+    eb = _load("error_breakdown")
+    P2 = make_calib()["P2"]
+    gts, dets = [], []
+    for k in range(40):
+        box = np.array([[-2.0 + 0.1 * k, 1.6, 10.0 + 0.5 * k, 1.5, 1.6, 3.9, 0.2]])
+        b2d = project_box3d_to_2d(box, P2)[0]
+        one = dict(types=["Car"], truncated=np.zeros(1), occluded=np.zeros(1, np.int64), alpha=np.zeros(1), box2d=b2d)
+        gts.append(Objects(boxes=box, **one))
+        det = box.copy()
+        if k < 20:
+            det[0, 6] += np.pi / 2
+        else:
+            det[0, 0] += 1.5
+        dets.append(Objects(boxes=det, score=np.array([0.9 - 0.01 * k]), **one))
+    ap = eb.breakdown(gts, dets, "3d", "0.5")
+
+    def made_true(frames):  # those frames' detections put on their cars, the others left wrong
+        out = [copy.deepcopy(d) for d in dets]
+        for k in frames:
+            out[k].boxes = gts[k].boxes.copy()
+        return evaluate(gts, out)["Car"]["3d"]["0.5"]["R11"]["moderate"]
+
+    for name in ("as predicted", "true depth", "true size", "true height (y)"):
+        assert ap[name] == pytest.approx(0.0), name
+    for name in ("true yaw", "true yaw + size", "true yaw + depth", "true yaw + depth + size"):
+        assert ap[name] == pytest.approx(made_true(range(20))), name
+    assert ap["true lateral (x)"] == pytest.approx(made_true(range(20, 40)))
+    # KITTI's protocol: n true detections give n score thresholds, which fill its recall
+    # samples 0/40 .. (n-1)/40. Half the cars found at precision 1, or at precision 0.5
+    # behind 20 wrong ones: 5 of the 11 R11 points (0, 0.1, .., 0.4); all 40: 10 of 11
+    assert ap["true yaw"] == pytest.approx(100 * 5 / 11)
+    assert ap["true lateral (x)"] == pytest.approx(100 * 0.5 * 5 / 11)
+    assert ap["true box (score and recall only)"] == pytest.approx(100 * 10 / 11)
+    assert dets[0].boxes[0, 6] == pytest.approx(0.2 + np.pi / 2)  # the detections given are left as they were

@@ -259,6 +259,10 @@ def _demo() -> Config:
     # at 416x128 the paper's radius would be 0.6 cells of the 4x13 grid; 0.8 is the smallest
     # that always reaches the cell holding the centre (0.71 cells away at most)
     c.model.objectness_radius = 0.8
+    # the stereo depth alignment searches +-3 m rather than 2: at 416 px a box's depth error
+    # is larger (measured on 4 demo models and held-out scenes, docs/results.md, "The
+    # alignment's span"); inference only
+    c.model.align_range = 3.0
     c.train.stage_iters = (100, 200, 500, 100)
     c.train.checkpoint_every = 200
     return c
