@@ -206,23 +206,24 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
     monkeypatch.setattr(TLNet, "align", fake_align)
     for mode in ("stereo", "mono"):
         torch.manual_seed(0)
-        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align_rescore on: contrast 1 keeps scores
+        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align_rescore on: sqrt(score * 1)
         model = TLNet(cfg.model).eval()
         inp = make_input(frame, cfg.model)
         plain = model.predict(inp)
         model.cfg.stereo_align = True
         aligned = model.predict(inp)
         assert len(plain["boxes"]) > 0
-        assert np.array_equal(plain["scores"], aligned["scores"])
         if mode == "mono":  # nothing to align with
+            assert np.array_equal(plain["scores"], aligned["scores"])
             assert np.array_equal(plain["boxes"], aligned["boxes"])
             continue
+        assert np.allclose(aligned["scores"], np.sqrt(plain["scores"]))
         assert calls == [len(plain["boxes"])]
         assert np.allclose(aligned["boxes"], slide_along_ray(plain["boxes"], frame.P2, 1.0), equal_nan=True)
     assert len(calls) == 1
 
 
-def test_rescoring_multiplies_by_the_contrast_and_reorders(scene, monkeypatch):
+def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monkeypatch):
     from tlnet.data.dataset import KittiDataset
 
     frame = KittiDataset(scene, "train", stereo=True)[0]
@@ -238,7 +239,7 @@ def test_rescoring_multiplies_by_the_contrast_and_reorders(scene, monkeypatch):
     model.cfg.stereo_align = True
     model.cfg.align_nms_iou = 1.0  # no second NMS here (tested below)
     out = model.predict(inp)
-    expect = plain["scores"] * np.maximum(contrast, 1e-3)
+    expect = np.sqrt(plain["scores"] * np.maximum(contrast, 1e-3))  # the geometric mean
     order = np.argsort(-expect, kind="stable")
     assert np.allclose(out["scores"], expect[order])
     assert np.array_equal(out["boxes"], plain["boxes"][order])
@@ -297,7 +298,7 @@ def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
         "boxes": np.repeat(b[:1], len(b), axis=0), "contrast": np.ones(len(b))})())
     model.cfg.stereo_align = True
     out = model.predict(inp)
-    assert len(out["boxes"]) == 1 and out["scores"][0] == plain["scores"][0]
+    assert len(out["boxes"]) == 1 and out["scores"][0] == pytest.approx(np.sqrt(plain["scores"][0]))  # contrast 1
     model.cfg.align_nms_iou = 1.0
     assert len(model.predict(inp)["boxes"]) == len(plain["boxes"])
 

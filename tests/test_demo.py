@@ -81,7 +81,8 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         assert_learned(out / mode, out / "data")
     # the stereo model once more with the depth alignment: each of its detections is one of the
     # stereo model's, slid along the left ray (its bottom centre projects to the same left pixel),
-    # perhaps turned, with its size and a score no higher (rescored by the alignment's contrast)
+    # perhaps turned, with its size and a score at most the square root of its score there
+    # (rescored by the geometric mean with the alignment's contrast, which is at most 1)
     assert "| stereo_align |" in report and "| stereo_align |" in printed
     align = json.loads((out / "stereo_align" / "eval.json").read_text())
     assert align["meta"]["frames"] == 3
@@ -95,7 +96,7 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         uv_p, uv_m = project_points(plain.boxes[:, :3], P2), project_points(moved.boxes[:, :3], P2)
         for b, uv, score in zip(moved.boxes, uv_m, moved.score):
             same = (np.abs(plain.boxes[:, 3:6] - b[3:6]).max(1) < 0.011) & (np.abs(uv_p - uv).max(1) < 2.0)
-            assert same.any() and score <= plain.score[same].max() + 1e-4, (fid, b)
+            assert same.any() and score <= np.sqrt(plain.score[same].max()) + 1e-4, (fid, b)
     pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
     assert any(p.endswith("_stereo_align.png") for p in pictures)
     assert any(p.endswith("_stereo.png") for p in pictures) and any(p.endswith("_mono.png") for p in pictures)

@@ -118,9 +118,9 @@ class ModelConfig:
     # turns only where that lowers the photometric cost by align_yaw_gain (a fraction)
     align_yaws: int = 8
     align_yaw_gain: float = 0.1
-    # each aligned box's score times its alignment contrast (how clearly the right image
-    # confirms the box at some depth: 0 where it cannot), so that boxes stereo cannot confirm
-    # rank lower
+    # each aligned box's score becomes sqrt(score * contrast), its alignment contrast being
+    # how clearly the right image confirms the box at some depth (0 where it cannot), so that
+    # boxes stereo cannot confirm rank lower
     align_rescore: bool = True
     # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
     # one car found at different depths can meet where the car is

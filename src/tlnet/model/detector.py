@@ -462,8 +462,11 @@ class TLNet(nn.Module):
             with self._part("stereo depth alignment"):
                 aligned = self.align(boxes, inp)
                 boxes = aligned.boxes
-                if cfg.align_rescore:  # order kept among boxes without a usable curve (contrast 0)
-                    scores = scores * np.maximum(aligned.contrast, 1e-3)
+                if cfg.align_rescore:
+                    # the geometric mean of score and contrast: ranked as their product, but on a
+                    # score's scale (the product of two fractions would fall below any drawing
+                    # threshold); order kept among boxes without a usable curve (contrast 0)
+                    scores = np.sqrt(scores * np.maximum(aligned.contrast, 1e-3))
                 order = class_nms(boxes, scores, labels, cfg.align_nms_iou) if cfg.align_nms_iou < 1 else \
                     np.argsort(-scores, kind="stable")
                 boxes, scores, labels = boxes[order], scores[order], labels[order]
