@@ -85,9 +85,10 @@ def test_experiments_run_a_derived_rows_source_first():
 
 
 def test_error_breakdown_makes_each_field_true_on_its_own():
-    # 40 frames, one car each (KITTI's R11 needs some 40 ground truths for its full recall
-    # resolution): the 20 best-scored detections are turned 90 degrees, the other 20 are
-    # 1.5 m off sideways; either error alone fails IoU 0.5
+    # 50 frames, one car each (KITTI's R11 needs some 40 ground truths for its full recall
+    # resolution), ten detections per kind of error, best-scored first: turned 90 degrees,
+    # 1.5 m off sideways, 1.2 m too far (along its width), 1.5 m too high, three times as long; each
+    # alone fails 3D IoU 0.5, and each stays within the 2 m that match a detection to its car
     import copy
 
     from tlnet.data.kitti import Objects
@@ -95,35 +96,40 @@ def test_error_breakdown_makes_each_field_true_on_its_own():
 
     eb = _load("error_breakdown")
     P2 = make_calib()["P2"]
+    errors = {"yaw": (6, np.pi / 2), "x": (0, 1.5), "z": (2, 1.2), "y": (1, -1.5), "size": (5, 7.8)}
+    kinds = list(errors)
     gts, dets = [], []
-    for k in range(40):
-        box = np.array([[-2.0 + 0.1 * k, 1.6, 10.0 + 0.5 * k, 1.5, 1.6, 3.9, 0.2]])
+    for k in range(50):
+        box = np.array([[-2.0 + 0.08 * k, 1.6, 10.0 + 0.4 * k, 1.5, 1.6, 3.9, 0.2]])
         b2d = project_box3d_to_2d(box, P2)[0]
         one = dict(types=["Car"], truncated=np.zeros(1), occluded=np.zeros(1, np.int64), alpha=np.zeros(1), box2d=b2d)
         gts.append(Objects(boxes=box, **one))
         det = box.copy()
-        if k < 20:
-            det[0, 6] += np.pi / 2
-        else:
-            det[0, 0] += 1.5
+        col, delta = errors[kinds[k // 10]]
+        det[0, col] += delta
         dets.append(Objects(boxes=det, score=np.array([0.9 - 0.01 * k]), **one))
     ap = eb.breakdown(gts, dets, "3d", "0.5")
 
-    def made_true(frames):  # those frames' detections put on their cars, the others left wrong
+    def made_true(*names):  # the frames of those errors given their cars, the others left wrong
         out = [copy.deepcopy(d) for d in dets]
-        for k in frames:
-            out[k].boxes = gts[k].boxes.copy()
+        for k in range(50):
+            if kinds[k // 10] in names:
+                out[k].boxes = gts[k].boxes.copy()
         return evaluate(gts, out)["Car"]["3d"]["0.5"]["R11"]["moderate"]
 
-    for name in ("as predicted", "true depth", "true size", "true height (y)"):
-        assert ap[name] == pytest.approx(0.0), name
-    for name in ("true yaw", "true yaw + size", "true yaw + depth", "true yaw + depth + size"):
-        assert ap[name] == pytest.approx(made_true(range(20))), name
-    assert ap["true lateral (x)"] == pytest.approx(made_true(range(20, 40)))
+    expected = {"as predicted": made_true(), "true yaw": made_true("yaw"), "true size": made_true("size"),
+                "true depth": made_true("z"), "true lateral (x)": made_true("x"), "true height (y)": made_true("y"),
+                "true yaw + size": made_true("yaw", "size"), "true yaw + depth": made_true("yaw", "z"),
+                "true yaw + depth + size": made_true("yaw", "z", "size"),
+                "true box (score and recall only)": made_true(*kinds)}
+    assert ap == pytest.approx(expected)
+    assert ap["as predicted"] == 0.0
     # KITTI's protocol: n true detections give n score thresholds, which fill its recall
-    # samples 0/40 .. (n-1)/40. Half the cars found at precision 1, or at precision 0.5
-    # behind 20 wrong ones: 5 of the 11 R11 points (0, 0.1, .., 0.4); all 40: 10 of 11
-    assert ap["true yaw"] == pytest.approx(100 * 5 / 11)
-    assert ap["true lateral (x)"] == pytest.approx(100 * 0.5 * 5 / 11)
-    assert ap["true box (score and recall only)"] == pytest.approx(100 * 10 / 11)
+    # samples 0/40 .. (n-1)/40. The ten turned cars, scored best, are found at precision 1:
+    # recall 0.2, 3 of the 11 R11 points (0, 0.1, 0.2); the ten too-long ones, scored last,
+    # at precision 10/50 at most; all 50 found: 11 of 11
+    assert ap["true yaw"] == pytest.approx(100 * 3 / 11)
+    assert ap["true size"] == pytest.approx(100 * 0.2 * 3 / 11)
+    assert ap["true box (score and recall only)"] == pytest.approx(100.0)
+    assert len(set(round(v, 6) for v in ap.values())) >= 7  # the variants really differ
     assert dets[0].boxes[0, 6] == pytest.approx(0.2 + np.pi / 2)  # the detections given are left as they were

@@ -40,9 +40,9 @@ benchmarks/stereo_align.py, docs/results.md).
 
 In the detector (:meth:`tlnet.model.detector.TLNet.align`, after the refinement's NMS) each
 box's score then becomes the geometric mean of itself and its contrast, sqrt(score *
-contrast) (``model.align_rescore``): a box the right image confirms clearly at some depth
-keeps much of its score, one it cannot confirm (background, a box without texture or off the
-right image) ranks lower. (The ranking, and so the AP, is that of the product; the square
+contrast) (``model.align_rescore``), which lies between the two: a box the right image
+confirms clearly at some depth keeps much of its score (a weak one can even rise), one it
+cannot confirm (background, a box without texture or off the right image) ranks lower. (The ranking, and so the AP, is that of the product; the square
 root keeps the scores on a score's scale, so that pictures drawn above a score still show
 the boxes.) Boxes that meet after the move
 (two detections of one car found at different depths) go through a BEV NMS once more
