@@ -38,6 +38,7 @@ import argparse
 import numpy as np
 import torch
 
+from tlnet import provenance
 from tlnet.atomic import atomic_path
 from tlnet.data.dataset import KittiDataset
 from tlnet.geometry import slide_along_ray
@@ -62,9 +63,12 @@ def main() -> None:
     ap.add_argument("--shifts", default="-4,-3,-2,-1,-0.5,0,0.5,1,2,3,4")
     ap.add_argument("--max-depth", type=float, default=50.0, help="cars nearer than this (m; default 50)")
     ap.add_argument("--plot", default=None)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
     args = ap.parse_args()
+    provenance.use_threads(args.threads)
     shifts = [float(s) for s in args.shifts.split(",")]
     model, cfg = load_model(args.checkpoint, "cpu")
+    print(provenance.describe(model.precision))
     stereo = model.stereo
     ds = KittiDataset(args.data, args.split, stereo=stereo)
     sums = {k: np.zeros(len(shifts)) for k in ("refine p", "rpn p", "s rpn", "s refine", "s image", "r image")}

@@ -1,6 +1,6 @@
 """Cost of coherence reweighting vs plain addition on the same stereo model and frames.
 
-Usage: python benchmarks/fusion_cost.py --checkpoint RUN/final.pt --data ROOT [--frames 20]
+Usage: python benchmarks/fusion_cost.py --checkpoint RUN/final.pt --data ROOT [--frames 20] [--threads N]
 
 Reweighting has no parameters, so the fusion of a trained stereo checkpoint can be swapped
 for timing: every other computation (anchors, RoIs, heads) is identical.
@@ -12,6 +12,7 @@ import time
 import numpy as np
 import torch
 
+from tlnet import provenance
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
 from tlnet.model.detector import make_input
@@ -24,7 +25,9 @@ def main():
     ap.add_argument("--split", default="val")
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
     args = ap.parse_args()
+    provenance.use_threads(args.threads)
     model, cfg = load_model(args.checkpoint, "cpu")
     ds = KittiDataset(args.data, args.split, stereo=True, with_labels=False)
     inputs = [make_input(ds[i], cfg.model) for i in range(min(args.frames, len(ds)))]
@@ -38,6 +41,7 @@ def main():
                 for inp in inputs:
                     model.predict(inp)
                 times[fusion].append((time.perf_counter() - t) / len(inputs))
+    print(provenance.describe(model.precision))
     rw, add = np.median(times["reweight"]), np.median(times["add"])
     print(f"{len(inputs)} frames x {args.repeat}: reweight {rw * 1000:.1f} ms/frame, add {add * 1000:.1f} ms/frame, "
           f"reweight/add = {rw / add:.3f}")

@@ -18,12 +18,12 @@ where max_anchors caps the anchor count (a worst case for the RoI stages).
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import numpy as np
 import torch
 
+from tlnet import provenance
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
@@ -42,7 +42,9 @@ def main() -> None:
     ap.add_argument("--precision", default=None, help="fp32 | bf16 | fp16 (default: the checkpoint's or preset's)")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--breakdown", action="store_true", help="time each step of predict separately")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
     args = ap.parse_args()
+    provenance.use_threads(args.threads)
     if args.checkpoint:
         model, cfg = load_model(args.checkpoint, "cpu",
                                 [f"train.precision={args.precision}"] if args.precision else ())
@@ -57,8 +59,7 @@ def main() -> None:
     total, backbone, outs = time_frames(model, inputs)
     anchors = [out["num_anchors"] for out in outs]
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
-          f"torch {torch.__version__}")
+    print(provenance.describe(model.precision))
     print(f"preset {cfg.preset}, mode {cfg.model.mode}, precision {model.precision}, input "
           f"{cfg.model.image_width}x{cfg.model.image_height}, {len(inputs)} frames, mean anchors into the RPN "
           f"{np.mean(anchors):.0f}")

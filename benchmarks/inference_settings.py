@@ -2,7 +2,7 @@
 
 Usage:
     python benchmarks/inference_settings.py --checkpoint RUN/final.pt --data ROOT [--split val]
-        [--frames N] --variant "name:model.key=v,model.key=v" [--variant ...]
+        [--frames N] [--threads N] --variant "name:model.key=v,model.key=v" [--variant ...]
 
 Every variant (plus ``default``, the checkpoint's own settings) runs over the same
 frames: mean ms/frame of ``model.predict``, the backbone forward timed separately on the
@@ -15,11 +15,10 @@ on frames the final evaluation does not use (e.g. another ``tlnet synth --seed``
 from __future__ import annotations
 
 import argparse
-import platform
 
 import numpy as np
-import torch
 
+from tlnet import provenance
 from tlnet.config import apply_inference_overrides, config_from_dict
 from tlnet.data.dataset import KittiDataset
 from tlnet.evaluation import evaluate
@@ -56,14 +55,16 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--frames", type=int, default=0, help="first N frames of the split (0: all)")
     ap.add_argument("--variant", action="append", default=[], help='"name:model.key=v,model.key=v"')
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
     args = ap.parse_args()
+    provenance.use_threads(args.threads)
     model, cfg = load_model(args.checkpoint, "cpu")
     ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo")
     n = len(ds) if args.frames <= 0 else min(args.frames, len(ds))
     frames = [ds[i] for i in range(n)]
     inputs = [make_input(f, cfg.model) for f in frames]
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads; "
-          f"{args.checkpoint} ({cfg.model.mode}), {n} frames of {args.split}")
+    print(provenance.describe(model.precision))
+    print(f"{args.checkpoint} ({cfg.model.mode}), {n} frames of {args.split}")
     print("| variant | settings | ms/frame | outside backbone | anchors | AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
     print("|---|---|---|---|---|---|---|---|")
     for name, overrides in [("default", [])] + [parse_variant(v) for v in args.variant]:

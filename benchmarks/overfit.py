@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tlnet import provenance
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.demo import paper_tables
@@ -49,6 +50,8 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
+    provenance.use_threads(make_config(args.preset, args.overrides).train.threads)  # --set train.threads=N
+    print(provenance.describe())
     ds = KittiDataset(args.data, args.split)
     counts = np.array([moderate_count(ds.labels(fid)) for fid in ds.ids])
     chosen = sorted(ds.ids[i] for i in np.argsort(-counts, kind="stable")[: args.frames])

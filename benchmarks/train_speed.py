@@ -25,13 +25,13 @@ fp16 GradScaler that ``tlnet train`` adds on a GPU.
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from contextlib import nullcontext
 
 import numpy as np
 import torch
 
+from tlnet import provenance
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.model.detector import TLNet, make_input
@@ -111,10 +111,9 @@ def main() -> None:
     precisions = args.compare.split(",") if args.compare else [base.train.precision]
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")] if args.sizes else \
         [(base.model.image_width, base.model.image_height)]
-    if base.train.threads:
-        torch.set_num_threads(base.train.threads)
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, "
-          f"torch {torch.__version__}; preset {args.preset}, schedule {base.train.stage_iters}, "
+    provenance.use_threads(base.train.threads)  # --set train.threads=N
+    print(provenance.describe())
+    print(f"preset {args.preset}, schedule {base.train.stage_iters}, "
           f"{args.iterations} timed steps per stage")
     rows = []
     for width, height in sizes:

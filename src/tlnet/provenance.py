@@ -87,12 +87,48 @@ def collect(device=None, precision: str | None = None, argv=None) -> dict:
         "device": None if device is None else str(device),
         "device_name": _device_name(device),
         "precision": precision,
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_name(),
         "cpu_count": os.cpu_count(),
         "world_size": int(os.environ.get("WORLD_SIZE", "1") or 1),
         "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "id": uuid.uuid4().hex[:12],  # tells two calls of the same second apart
     }
+
+
+def cpu_name() -> str:
+    """The CPU's model name ("AMD EPYC ...", from /proc/cpuinfo where there is one):
+    ``platform.processor()`` says only "x86_64" on Linux, and speed figures need the model."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def use_threads(threads: int | None) -> int:
+    """Pin torch's CPU threads (``threads`` > 0; 0 or None keeps torch's default, all
+    cores) and return the count in force. Benchmarks call it so their output can say it."""
+    import torch
+
+    if threads:
+        torch.set_num_threads(int(threads))
+    return torch.get_num_threads()
+
+
+def describe(precision: str | None = None) -> str:
+    """One line for a benchmark's output: what a reader needs to reproduce its figures
+    (README, "Determinism"): the code, torch, the CPU and torch's thread count, the command."""
+    import torch
+
+    code = code_version()
+    commit = (code["commit"] or "")[:10] or f"tlnet {code['tlnet']} (no git checkout)"
+    dirty = " + uncommitted changes" if code.get("dirty") else ""
+    prec = f", precision {precision}" if precision else ""
+    return (f"code {commit}{dirty}; torch {torch.__version__}; {cpu_name()} ({os.cpu_count()} cores), "
+            f"{torch.get_num_threads()} torch threads{prec}; command: {command_line()}")
 
 
 def _device_name(device):
