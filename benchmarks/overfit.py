@@ -50,8 +50,6 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
-    provenance.use_threads(make_config(args.preset, args.overrides).train.threads)  # --set train.threads=N
-    print(provenance.describe())
     ds = KittiDataset(args.data, args.split)
     counts = np.array([moderate_count(ds.labels(fid)) for fid in ds.ids])
     chosen = sorted(ds.ids[i] for i in np.argsort(-counts, kind="stable")[: args.frames])
@@ -59,6 +57,8 @@ def main() -> None:
           + " ".join(chosen))
     out = Path(args.out)
     cfg = make_config(args.preset, DEFAULTS + [f"train.val_frames={len(chosen)}"] + args.overrides, mode=args.mode)
+    provenance.use_threads(cfg.train.threads)  # --set train.threads=N; training pins the same count
+    print(provenance.describe())
     if not (out / "final.pt").exists():
         train(cfg, args.data, chosen, out, resume=(out / "last.pt").exists(), val_split=chosen)
     model, _ = load_model(out / "final.pt", "cpu")

@@ -19,13 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from tlnet import provenance
 
 LINE = re.compile(r"trained (\d+) iterations in (\d+) s \(([\d.]+) it/s, ([\d.]+) frames/s")
 
@@ -77,7 +78,7 @@ def main() -> None:
                                    args.overrides, Path(tmp)))
             print(rows[-1], flush=True)
     base = rows[0]["frames_per_s"]
-    print(f"\n{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; preset {args.preset}, "
+    print(f"\n{provenance.cpu_name()}, {os.cpu_count()} CPUs; preset {args.preset}, "
           f"{args.mode}, {args.steps} steps from scratch\n")
     print("| layout (processes x frames) | threads each | steps/s | frames/s | vs " + rows[0]["layout"] + " |")
     print("|---|---|---|---|---|")
