@@ -7,7 +7,7 @@ Usage:
 Every variant (plus ``default``, the checkpoint's own settings) runs over the same
 frames: mean ms/frame of ``model.predict``, the backbone forward timed separately on the
 same inputs (its share is what the rest costs), mean anchors into the RPN, and
-AP_3D / AP_BEV at IoU 0.5 and AP_LOC at 1 m, Car moderate R11. Only keys listed in
+AP_3D at IoU 0.3 and 0.5, AP_BEV at IoU 0.5 and AP_LOC at 1 m, Car moderate R11. Only keys listed in
 ``tlnet.config.INFERENCE_KEYS`` may change, as with ``tlnet infer --set``. Choose settings
 on frames the final evaluation does not use (e.g. another ``tlnet synth --seed``).
 """
@@ -44,7 +44,7 @@ def run_variant(model, frames, inputs, overrides, base_cfg) -> dict:
     ap = evaluate([f.labels for f in frames], dets)["Car"]
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
     return {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),
-            "3d": ap["3d"]["0.5"]["R11"]["moderate"], "bev": ap["bev"]["0.5"]["R11"]["moderate"],
+            "3d03": ap["3d"]["0.3"]["R11"]["moderate"], "3d": ap["3d"]["0.5"]["R11"]["moderate"], "bev": ap["bev"]["0.5"]["R11"]["moderate"],
             "loc": ap["loc"]["1.0"]["R11"]["moderate"]}
 
 
@@ -65,12 +65,12 @@ def main() -> None:
     inputs = [make_input(f, cfg.model) for f in frames]
     print(provenance.describe(model.precision))
     print(f"{args.checkpoint} ({cfg.model.mode}), {n} frames of {args.split}")
-    print("| variant | settings | ms/frame | outside backbone | anchors | AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| variant | settings | ms/frame | outside backbone | anchors | AP_3D@0.3 | AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, overrides in [("default", [])] + [parse_variant(v) for v in args.variant]:
         r = run_variant(model, frames, inputs, overrides, cfg)
         print(f"| {name} | {' '.join(overrides) or '-'} | {r['ms']:.1f} | {r['outside']:.1f} % | {r['anchors']:.0f} | "
-              f"{r['3d']:.2f} | {r['bev']:.2f} | {r['loc']:.2f} |", flush=True)
+              f"{r['3d03']:.2f} | {r['3d']:.2f} | {r['bev']:.2f} | {r['loc']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

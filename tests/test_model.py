@@ -11,8 +11,8 @@ from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import read_labels
 from tlnet.geometry import alpha_from_ry, project_points
 from tlnet.model.anchors import (
-    anchor_grid, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
-    objectness_targets, to_axis_aligned,
+    anchor_grid, bev_extents, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
+    iou_bev_axis_aligned, objectness_targets, to_axis_aligned,
 )
 from tlnet.model.detector import TLNet, make_input
 from tlnet.training import load_checkpoint_file, stage_of, train
@@ -359,3 +359,72 @@ def test_slid_copies_train_the_box_regression_whatever_their_iou(scene):
         out = model.forward_train(make_input(ds[0], cfg.model), 3, np.random.default_rng(0))
         losses[copies] = float(out["refine_box"].detach())
     assert losses[0] == 0.0 and losses[4] > 0.01
+
+
+def test_box_voting_is_the_score_weighted_mean_of_overlapping_boxes():
+    """Hand-computed: three cars at z = 10, 10.4 and 30 (yaw 0, 1.6 x 3.9 m footprint). The
+    first two overlap by BEV IoU (3.9 - 0.4) / (3.9 + 0.4) = 0.81, the third overlaps neither."""
+    from tlnet.model.postprocess import vote
+
+    boxes = np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0],
+                      [0.0, 1.6, 10.4, 1.7, 1.6, 3.9, 0.3],
+                      [2.0, 1.6, 30.0, 1.5, 1.6, 3.9, 0.0]])
+    scores = np.array([0.6, 0.2, 0.9])
+    out = vote(boxes[[0, 2]], boxes, scores, iou=0.5, min_score=0.05)
+    # z = (0.6 * 10 + 0.2 * 10.4) / 0.8 = 10.1; h = (0.6 * 1.5 + 0.2 * 1.7) / 0.8 = 1.55
+    np.testing.assert_allclose(out[0], [0.0, 1.6, 10.1, 1.55, 1.6, 3.9, 0.0])
+    np.testing.assert_allclose(out[1], boxes[2])  # alone: unchanged
+    # above the pair's IoU (0.81) or below the second box's score, nobody else votes
+    np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.85, min_score=0.05)[0], boxes[0])
+    np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.5, min_score=0.3)[0], boxes[0])
+
+
+def test_box_voting_moves_the_detections_only_when_switched_on():
+    from tlnet.model.postprocess import detections
+
+    cfg = make_config("tiny").model
+    props = np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0], [0.0, 1.6, 10.4, 1.5, 1.6, 3.9, 0.0]])
+    cls = torch.log(torch.tensor([[0.4, 0.6], [0.8, 0.2]]))
+    box, ori = torch.zeros(2, 6), torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    plain, s_plain, _ = detections(props, cls, box, ori, cfg)
+    assert len(plain) == 1 and plain[0, 2] == pytest.approx(10.0)  # the 0.2 box is suppressed
+    cfg.final_vote_iou = 0.5
+    voted, s_voted, _ = detections(props, cls, box, ori, cfg)
+    assert voted[0, 2] == pytest.approx(10.1) and s_voted[0] == pytest.approx(s_plain[0])
+
+
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_a_second_refinement_pass_scores_the_boxes_it_outputs(scene, mode):
+    """refine_iterate: "score" outputs first-pass boxes, each with the score the head gives
+    that very box when it is cropped again; "box" moves them by the second pass's deltas;
+    "off" is the one pass of the paper."""
+    from tlnet.model.postprocess import refined_boxes
+
+    torch.manual_seed(0)
+    cfg = make_config("tiny", ["model.score_threshold=0", "model.objectness_threshold=0"], mode=mode).model
+    model = TLNet(cfg).eval()
+    inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg)
+    with torch.no_grad():
+        _, feat, _ = model.features(inp)
+        plain = model.predict(inp)
+        props = plain["proposals"]
+        first = refined_boxes(props, *model.run_head(model.refine, model.roi_features(feat, props, inp, "refine")), cfg)
+        cfg.refine_iterate = "score"
+        again = model.predict(inp)
+        cls, _, _ = model.run_head(model.refine, model.roi_features(feat, again["boxes"], inp, "refine"))
+        cfg.refine_iterate = "box"
+        moved = model.predict(inp)
+    assert len(props) > 1 and len(again["boxes"]) > 0
+    for b in plain["boxes"]:  # "off": the plain detections are first-pass boxes too
+        assert np.abs(first[0] - b).max(axis=1).min() < 1e-9
+    # every output box is one of the first pass's boxes, scored by the head on that box
+    for b in again["boxes"]:
+        assert np.abs(first[0] - b).max(axis=1).min() < 1e-9
+    np.testing.assert_allclose(again["scores"], torch.softmax(cls, 1)[:, 1].double().numpy(), rtol=1e-5, atol=1e-6)
+    assert list(again["scores"]) == sorted(again["scores"], reverse=True)
+    # "box": moved off the first pass's boxes by the second pass's deltas, then NMS again
+    assert any(np.abs(first[0] - b).max(axis=1).min() > 1e-3 for b in moved["boxes"])
+    assert list(moved["scores"]) == sorted(moved["scores"], reverse=True)
+    extents = bev_extents(to_axis_aligned(moved["boxes"]))
+    overlap = iou_bev_axis_aligned(to_axis_aligned(moved["boxes"]), to_axis_aligned(moved["boxes"]))
+    assert len(extents) and (np.triu(overlap, 1) <= cfg.final_nms_iou).all()

@@ -93,6 +93,16 @@ class ModelConfig:
     refine_depth_jitter: float = 2.0
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
+    # beyond the paper: box voting. Each box the final NMS keeps becomes the score-weighted
+    # mean (x, y, z, h, w, l; its own heading) of the class's refined boxes that overlap it by
+    # at least this axis-aligned BEV IoU and pass score_threshold. 0: off (the paper). The
+    # best-scoring box of a cluster is often not its best-placed one (benchmarks/stage_recall.py)
+    final_vote_iou: float = 0.0
+    # beyond the paper, inference only: the refinement head run a second time on its own
+    # boxes. "score": the first pass's boxes ranked by the second pass's score, which judges the
+    # box that is output rather than the proposal it came from; "box": boxes and scores of the
+    # second pass; "off": one pass (the paper)
+    refine_iterate: str = "off"
     final_topk: int = 100
     score_threshold: float = 0.05
     dropout: float = 0.5
@@ -458,6 +468,8 @@ MODEL_RULES = {
     "orientation": _one_of("local", "global"),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),
+    "final_vote_iou": _IOU,
+    "refine_iterate": _one_of("off", "score", "box"),
     "score_threshold": _between(0, 1),
     "dropout": _between(0, 1, below_hi=True),  # 1 would zero every activation
     "fusion_rpn": _one_of("reweight", "add", "concat"),
@@ -543,7 +555,8 @@ LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_m
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
 INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
-                  "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "score_threshold", "stereo_align",
+                  "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
+                  "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
                   "align_rescore", "align_nms_iou", "align_occlusion")
 # Run settings that inference honours too: the numeric precision and the memory layout.

@@ -39,8 +39,8 @@ from ..config import ModelConfig, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray
 from . import precision as amp
 from .alignment import align_depth
-from .anchors import anchor_grid, centre_cells, encode_refine, encode_rpn, frame_anchors, objectness_targets, \
-    to_axis_aligned
+from .anchors import (anchor_grid, centre_cells, decode_refine, encode_refine, encode_rpn, frame_anchors,
+                      objectness_targets, to_axis_aligned)
 from .backbone import VGGPyramid
 from .coherence import fuse, fused_channels
 from .heads import RefineHead, RPNHead
@@ -48,7 +48,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample
-from .postprocess import class_nms, class_rows, detections, nms_topk, proposals
+from .postprocess import class_nms, class_rows, detections, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -436,6 +436,18 @@ class TLNet(nn.Module):
         rpn_maps, ref_maps = self.rpn_map(feat).split(self.views), feat.float().contiguous().split(self.views)
         return [self._frame_detections(inp, obj_logits[i], rpn_maps[i], ref_maps[i]) for i, inp in enumerate(frames)]
 
+    def refine_again(self, refined: tuple, ref_map: torch.Tensor, inp: FrameInput) -> tuple:
+        """``refine_iterate``: the refinement head on its own (C * K) boxes ``refined`` (from
+        :func:`refined_boxes`), each scored by the second pass for its own class (and, for
+        "box", moved by that pass's deltas); then :func:`select`."""
+        boxes, _, labels = refined
+        cls, box, ori = self.run_head(self.refine, self.roi_features(ref_map, boxes, inp, "refine"))
+        scores = torch.softmax(cls, 1).cpu().numpy().astype(np.float64)[np.arange(len(labels)), 1 + labels]
+        if self.cfg.refine_iterate == "box":
+            deltas = torch.cat([class_rows(box, labels, 6), class_rows(ori, labels, 2)], 1).double().cpu().numpy()
+            boxes = decode_refine(boxes, deltas, self.cfg.orientation)
+        return select(boxes, scores, labels, self.cfg)
+
     def _frame_detections(self, inp: FrameInput, obj_logits, rpn_map, ref_map) -> dict:
         cfg = self.cfg
         with self._part("objectness + anchor filter"):
@@ -457,7 +469,11 @@ class TLNet(nn.Module):
             x = self.roi_features(ref_map, props, inp, "refine")
         with self._part("refinement head + decoding + NMS"):
             cls, box, ori = self.run_head(self.refine, x)
-            boxes, scores, labels = detections(props, cls, box, ori, cfg)
+            if cfg.refine_iterate == "off":
+                boxes, scores, labels = detections(props, cls, box, ori, cfg)
+        if cfg.refine_iterate != "off":
+            with self._part("second refinement pass"):
+                boxes, scores, labels = self.refine_again(refined_boxes(props, cls, box, ori, cfg), ref_map, inp)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):
                 aligned = self.align(boxes, inp)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torchvision.ops import nms
+from torchvision.ops import box_iou, nms
 
 from ..config import ModelConfig
 from .anchors import bev_extents, decode_refine, decode_rpn, from_axis_aligned, to_axis_aligned
@@ -75,25 +75,67 @@ def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: tor
     """Refinement outputs of (K, 7) proposals -> ((N, 7) boxes, (N,) float64 scores, (N,)
     class indices): for each class, its score, its box deltas, BEV NMS, top ``final_topk``
     and ``score_threshold``; the classes' detections are then ordered by score."""
+    return select(*refined_boxes(props, cls, box, ori, cfg), cfg)
+
+
+def refined_boxes(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor,
+                  cfg: ModelConfig) -> tuple:
+    """Every proposal decoded for every class, before any NMS: ((C * K, 7) boxes, (C * K,)
+    float64 scores, (C * K,) class indices), class by class (C = number of classes)."""
     probs = torch.softmax(cls, 1).cpu()
-    n_cls = probs.shape[1] - 1
     out_boxes, out_scores, out_labels = [], [], []
-    for k in range(n_cls):
-        scores = probs[:, 1 + k].contiguous()
+    for k in range(probs.shape[1] - 1):
         rows = np.full(len(props), k)
         deltas = torch.cat([class_rows(box, rows, 6), class_rows(ori, rows, 2)], 1).double().cpu().numpy()
-        boxes = decode_refine(props, deltas, cfg.orientation)
-        keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(boxes))).float(), scores, cfg.final_nms_iou,
-                        cfg.final_topk).numpy()
-        keep = keep[scores.numpy()[keep] >= cfg.score_threshold]
-        out_boxes.append(boxes[keep])
-        out_scores.append(scores.numpy()[keep].astype(np.float64))
+        out_boxes.append(decode_refine(props, deltas, cfg.orientation))
+        out_scores.append(probs[:, 1 + k].numpy().astype(np.float64))
+        out_labels.append(rows.astype(np.int64))
+    return tuple(np.concatenate(a) for a in (out_boxes, out_scores, out_labels))
+
+
+def select(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, cfg: ModelConfig) -> tuple:
+    """The detections among scored (N, 7) boxes of classes ``labels``: per class BEV NMS at
+    ``final_nms_iou``, top ``final_topk``, ``score_threshold`` and, where
+    ``final_vote_iou`` > 0, box voting (:func:`vote`); then all classes ordered by score."""
+    out_boxes, out_scores, out_labels = [], [], []
+    for k in np.unique(labels):
+        rows = np.flatnonzero(labels == k)
+        b, s = boxes[rows], np.asarray(scores[rows], np.float64)
+        keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(b))).float(), torch.from_numpy(s).float(),
+                        cfg.final_nms_iou, cfg.final_topk).numpy()
+        keep = keep[s[keep] >= cfg.score_threshold]
+        kept = b[keep]
+        if cfg.final_vote_iou > 0 and len(keep):
+            kept = vote(kept, b, s, cfg.final_vote_iou, cfg.score_threshold)
+        out_boxes.append(kept)
+        out_scores.append(s[keep])
         out_labels.append(np.full(len(keep), k, np.int64))
+    if not out_boxes:
+        return np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64)
     boxes, scores, labels = (np.concatenate(a) for a in (out_boxes, out_scores, out_labels))
-    if n_cls > 1:
+    if len(out_boxes) > 1:
         order = np.argsort(-scores, kind="stable")
         boxes, scores, labels = boxes[order], scores[order], labels[order]
     return boxes, scores, labels
+
+
+def vote(kept: np.ndarray, boxes: np.ndarray, scores: np.ndarray, iou: float, min_score: float) -> np.ndarray:
+    """Box voting: each of the (M, 7) ``kept`` boxes becomes the score-weighted mean (x, y, z,
+    h, w, l) of the (N, 7) ``boxes`` (scores (N,)) scoring at least ``min_score`` whose
+    axis-aligned BEV IoU with it is at least ``iou``; its heading stays its own (the mean of
+    headings near t and t + pi is meaningless). A kept box is among ``boxes``, so it always
+    votes for itself. Returns (M, 7)."""
+    voters = np.flatnonzero(scores >= min_score)
+    out = np.array(kept, dtype=np.float64, copy=True)
+    if len(voters) == 0:
+        return out
+    ext = lambda b: torch.from_numpy(bev_extents(to_axis_aligned(b))).double()
+    overlap = (box_iou(ext(kept), ext(boxes[voters])) >= iou).numpy()  # (M, V)
+    w = overlap * scores[voters][None, :]
+    total = w.sum(1, keepdims=True)
+    has = total[:, 0] > 0
+    out[has, :6] = (w @ boxes[voters, :6])[has] / total[has]
+    return out
 
 
 def class_nms(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou: float) -> np.ndarray:
