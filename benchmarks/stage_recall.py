@@ -8,7 +8,8 @@ For every moderate ground-truth object of the model's classes, the best bird's-e
 
 * ``pool``: every anchor of its class, before the objectness filter (the grid's reach);
 * ``anchors``: the anchors that the front-view objectness keeps;
-* ``proposals``: the RPN's top K after NMS (class-agnostic: they carry no label);
+* ``proposals``: the RPN's top K after NMS, of every class (a multi-class model's proposals
+  of other classes count too);
 * ``refined``: every proposal after the refinement's regression for its class, before the
   final NMS, the score threshold and the stereo depth alignment (where the regression
   moves boxes away from their objects, this drops below ``proposals``);
@@ -16,10 +17,11 @@ For every moderate ground-truth object of the model's classes, the best bird's-e
   and the score threshold leave, then aligned where ``model.stereo_align`` is on);
 * ``dets >= 0.3``: those scoring at least 0.3.
 
-The recall at an IoU is the fraction of objects whose best box reaches it; each stage can
-only lose objects the one before it had (an anchor is moved by the RPN's deltas, so a
-proposal may also find one its anchor missed). The IoUs are KITTI's BEV thresholds of each
-class (0.5 for all three; 0.25 for Pedestrian and Cyclist; 0.3 for Car is TLNet's). Also
+The recall at an IoU is the fraction of objects whose best box reaches it. A stage mostly
+loses objects the one before it had, but a box that is moved can also find one: an anchor
+by the RPN's deltas, a proposal by the refinement's, a detection by the stereo depth
+alignment. The IoUs are KITTI's BEV thresholds of each class (0.5 for all three; 0.7 for Car
+too; 0.25 for Pedestrian and Cyclist; 0.3 for Car is TLNet's). Also
 the mean number of boxes of each stage per frame. Inference-only overrides as ``tlnet infer
 --set``. Choose nothing from these figures on the frames a final evaluation uses.
 """
@@ -41,9 +43,9 @@ from tlnet.model.detector import make_input
 STAGES = ("pool", "anchors", "proposals", "refined", "detections", "dets >= 0.3")
 # the refinement's boxes for every proposal: no final NMS, top K, threshold or alignment
 EVERY_BOX = ("model.final_nms_iou=1.0", "model.final_topk=1000000", "model.score_threshold=0",
-             "model.stereo_align=false")
+             "model.stereo_align=false", "model.final_vote_iou=0", "model.refine_iterate=off")
 IOUS = {"Car": (0.3, 0.5, 0.7), "Pedestrian": (0.25, 0.5), "Cyclist": (0.25, 0.5)}
-NEAR = 4.0  # m: boxes whose centre is farther than this from an object cannot overlap it
+NEAR = 4.0  # m: a box whose centre is farther than this overlaps the object by IoU ~0 at most
 
 
 def best_iou(gt: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -83,8 +85,10 @@ def main() -> None:
         inp = make_input(frame, cfg.model)
         out = model.predict(inp)
         model.cfg = every.model
-        refined = model.predict(inp)
-        model.cfg = cfg.model
+        try:
+            refined = model.predict(inp)
+        finally:
+            model.cfg = cfg.model
         pool, _, _, pool_label = model.anchor_pool(inp)
         anchors, anchor_label = model.select_anchors(out["objectness"], inp, with_classes=True)
         counts["pool"] += len(pool)

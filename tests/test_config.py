@@ -126,6 +126,8 @@ BAD_VALUES = [
     ("model.rpn_pre_nms=0", "model.rpn_pre_nms must be an integer >= 1"),
     ("model.final_topk=0", "model.final_topk must be an integer >= 1"),
     ("model.score_threshold=1.5", "model.score_threshold must be in [0, 1]"),
+    ("model.final_vote_iou=1.5", "model.final_vote_iou must be in [0, 1], got 1.5"),
+    ("model.refine_iterate=twice", "model.refine_iterate must be one of off, score, box, got 'twice'"),
     ("model.refine_jitter_copies=-1", "model.refine_jitter_copies must be an integer >= 0"),
     ("model.refine_depth_jitter=-0.5", "model.refine_depth_jitter must be a number >= 0"),
     ("model.coherence_pool=1,1,1", "model.coherence_pool must be 2 integers >= 1"),
@@ -276,6 +278,11 @@ def test_inference_overrides_are_validated():
     cfg = make_config("tiny")
     apply_inference_overrides(cfg, ["model.score_threshold=1", "train.precision=bf16"])
     assert cfg.model.score_threshold == 1.0 and cfg.train.precision == "bf16"
+    # the second refinement pass and box voting are inference settings, off by default
+    cfg = make_config("tiny")
+    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou) == ("off", 0.0)
+    apply_inference_overrides(cfg, ["model.refine_iterate=score", "model.final_vote_iou=0.5"])
+    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou) == ("score", 0.5)
     cfg.train.lr = -1.0  # even without overrides the config is checked
     with pytest.raises(TLNetError, match="train.lr"):
         apply_inference_overrides(cfg, [])

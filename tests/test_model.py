@@ -362,21 +362,21 @@ def test_slid_copies_train_the_box_regression_whatever_their_iou(scene):
 
 
 def test_box_voting_is_the_score_weighted_mean_of_overlapping_boxes():
-    """Hand-computed: three cars at z = 10, 10.4 and 30 (yaw 0, 1.6 x 3.9 m footprint). The
-    first two overlap by BEV IoU (3.9 - 0.4) / (3.9 + 0.4) = 0.81, the third overlaps neither."""
+    """Hand-computed: three cars at z = 10, 10.4 and 30 (yaw 0: 3.9 m along x, 1.6 m along z).
+    The first two overlap by BEV IoU (1.6 - 0.4) / (1.6 + 0.4) = 0.6, the third overlaps neither."""
     from tlnet.model.postprocess import vote
 
     boxes = np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0],
                       [0.0, 1.6, 10.4, 1.7, 1.6, 3.9, 0.3],
                       [2.0, 1.6, 30.0, 1.5, 1.6, 3.9, 0.0]])
     scores = np.array([0.6, 0.2, 0.9])
-    out = vote(boxes[[0, 2]], boxes, scores, iou=0.5, min_score=0.05)
+    out = vote(boxes[[0, 2]], boxes, scores, iou=0.55, min_score=0.05)
     # z = (0.6 * 10 + 0.2 * 10.4) / 0.8 = 10.1; h = (0.6 * 1.5 + 0.2 * 1.7) / 0.8 = 1.55
     np.testing.assert_allclose(out[0], [0.0, 1.6, 10.1, 1.55, 1.6, 3.9, 0.0])
     np.testing.assert_allclose(out[1], boxes[2])  # alone: unchanged
-    # above the pair's IoU (0.81) or below the second box's score, nobody else votes
-    np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.85, min_score=0.05)[0], boxes[0])
-    np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.5, min_score=0.3)[0], boxes[0])
+    # above the pair's IoU (0.6) or below the second box's score, nobody else votes
+    np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.65, min_score=0.05)[0], boxes[0])
+    np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.55, min_score=0.3)[0], boxes[0])
 
 
 def test_box_voting_moves_the_detections_only_when_switched_on():
@@ -428,3 +428,38 @@ def test_a_second_refinement_pass_scores_the_boxes_it_outputs(scene, mode):
     extents = bev_extents(to_axis_aligned(moved["boxes"]))
     overlap = iou_bev_axis_aligned(to_axis_aligned(moved["boxes"]), to_axis_aligned(moved["boxes"]))
     assert len(extents) and (np.triu(overlap, 1) <= cfg.final_nms_iou).all()
+
+
+def test_the_second_pass_of_a_three_class_model_uses_each_box_s_own_class(scene):
+    """refine_iterate with 3 classes: each output box is its class's first-pass box, scored
+    ("score") by the second pass's probability of that class, or moved ("box") by that class's
+    second-pass deltas; checked against the head run by hand on the first pass's boxes."""
+    from tlnet.model.postprocess import class_rows, refined_boxes
+
+    torch.manual_seed(1)
+    cfg = make_config("tiny", ["model.classes=Car,Pedestrian,Cyclist", "model.score_threshold=0",
+                               "model.objectness_threshold=0", "model.final_nms_iou=1.0",
+                               "model.final_topk=100000"], mode="stereo").model
+    model = TLNet(cfg).eval()
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
+    with torch.no_grad():
+        _, feat, _ = model.features(inp)
+        props = model.predict(inp)["proposals"]
+        boxes, _, labels = refined_boxes(props, *model.run_head(model.refine, model.roi_features(feat, props, inp,
+                                                                                               "refine")), cfg)
+        cls, box, ori = model.run_head(model.refine, model.roi_features(feat, boxes, inp, "refine"))
+        cfg.refine_iterate = "score"
+        scored = model.predict(inp)
+        cfg.refine_iterate = "box"
+        moved = model.predict(inp)
+    assert set(np.unique(labels)) == {0, 1, 2} and len(scored["boxes"]) == len(boxes)  # no NMS: all kept
+    probs = torch.softmax(cls, 1).double().numpy()
+    want_score = probs[np.arange(len(labels)), 1 + labels]
+    want_moved = decode_refine(boxes, torch.cat([class_rows(box, labels, 6), class_rows(ori, labels, 2)], 1)
+                               .double().numpy(), cfg.orientation)
+    for out, want_boxes in ((scored, boxes), (moved, want_moved)):
+        for b, s, lab in zip(out["boxes"], out["scores"], out["labels"]):
+            i = np.flatnonzero((labels == lab) & (np.abs(want_boxes - b).max(axis=1) < 1e-6))
+            assert len(i) >= 1 and want_score[i[0]] == pytest.approx(s, rel=1e-5, abs=1e-7)
+    # another class's probability would not do: the three columns differ
+    assert np.abs(probs[:, 1] - probs[:, 2]).max() > 1e-4

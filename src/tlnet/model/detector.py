@@ -472,7 +472,8 @@ class TLNet(nn.Module):
             if cfg.refine_iterate == "off":
                 boxes, scores, labels = detections(props, cls, box, ori, cfg)
         if cfg.refine_iterate != "off":
-            with self._part("second refinement pass"):
+            # every class's box of every proposal is cropped again (C * K RoIs)
+            with self._part("second refinement pass + decoding + NMS"):
                 boxes, scores, labels = self.refine_again(refined_boxes(props, cls, box, ori, cfg), ref_map, inp)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):

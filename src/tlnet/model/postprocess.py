@@ -103,7 +103,7 @@ def select(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, cfg: Model
         b, s = boxes[rows], np.asarray(scores[rows], np.float64)
         keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(b))).float(), torch.from_numpy(s).float(),
                         cfg.final_nms_iou, cfg.final_topk).numpy()
-        keep = keep[s[keep] >= cfg.score_threshold]
+        keep = keep[s[keep].astype(np.float32) >= cfg.score_threshold]  # as the float32 scores always were
         kept = b[keep]
         if cfg.final_vote_iou > 0 and len(keep):
             kept = vote(kept, b, s, cfg.final_vote_iou, cfg.score_threshold)
