@@ -106,6 +106,7 @@ from tlnet.data.dataset import KittiDataset
 from tlnet.data.synth.generate import generate_dataset
 from tlnet.errors import TLNetError
 from tlnet.inference import load_model, predict_dataset
+from tlnet.provenance import cpu_name
 from tlnet.training import STAGE_NAMES, train
 
 LOSS_TERMS = ("objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori")
@@ -446,7 +447,7 @@ class Check:
 
 def environment(device: torch.device) -> dict:
     env = {"device": str(device), "torch": torch.__version__, "python": platform.python_version(),
-           "cpu": platform.processor() or platform.machine(), "cpu_threads": torch.get_num_threads()}
+           "cpu": cpu_name(), "cpu_threads": torch.get_num_threads()}
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
         env.update(device_name=torch.cuda.get_device_name(device), cuda=torch.version.cuda,

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from tlnet.cli import main as cli_main
-from tlnet.config import KITTI_MEAN_SIZES, class_sizes, class_stride, make_config
+from tlnet.config import KITTI_MEAN_SIZES, class_anchor_cap, class_sizes, class_stride, make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import Objects, read_labels, write_labels
 from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
@@ -67,12 +67,31 @@ def test_the_anchor_pool_holds_each_class_at_its_size_and_stride(scene):
         assert spacing == pytest.approx(1.0 if k == 0 else 0.5)
     # half the stride: about four times the anchors over the same ground
     assert 3.0 < (label == 1).sum() / (label == 0).sum() < 5.0
-    # every anchor passes a zero threshold; each class is capped on its own
+    # every anchor passes a zero threshold; each class is capped on its own, the classes at
+    # half the stride at 4 x 50 (the same ground as the car's 50)
     model.cfg.objectness_threshold = 0.0
     model.cfg.max_anchors = 50
+    assert (label == 1).sum() > 200 and (label == 2).sum() > 200  # so that the cap cuts
+    anchors, kept = model.select_anchors(np.ones((2, 6)), inp, with_classes=True)
+    assert [int((kept == k).sum()) for k in range(3)] == [50, 200, 200]
+    assert len(model.select_anchors(np.ones((2, 6)), inp)) == 450
+    # the rule of checkpoints written before anchor_cap_by_area: one cap for every class
+    model.cfg.anchor_cap_by_area = False
     anchors, kept = model.select_anchors(np.ones((2, 6)), inp, with_classes=True)
     assert [int((kept == k).sum()) for k in range(3)] == [50, 50, 50]
     assert len(model.select_anchors(np.ones((2, 6)), inp)) == 150
+
+
+def test_the_anchor_cap_of_a_class_scales_with_its_ground_per_anchor():
+    m = make_config("cpu", [THREE]).model
+    assert (m.max_anchors, m.anchor_stride, m.anchor_stride_small) == (12000, 0.5, 0.25)
+    assert [class_anchor_cap(m, c) for c in m.classes] == [12000, 48000, 48000]
+    m = make_config("cpu", [THREE, "model.anchor_stride_small=0.2"]).model
+    assert [class_anchor_cap(m, c) for c in m.classes] == [12000, 75000, 75000]  # (0.5 / 0.2)^2 = 6.25
+    m = make_config("cpu", [THREE, "model.anchor_cap_by_area=false"]).model
+    assert [class_anchor_cap(m, c) for c in m.classes] == [12000, 12000, 12000]
+    paper = make_config("paper", [THREE]).model  # one stride for all: one cap
+    assert [class_anchor_cap(paper, c) for c in paper.classes] == [paper.max_anchors] * 3
 
 
 def test_an_anchor_matches_ground_truth_of_its_own_class_only():

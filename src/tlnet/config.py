@@ -63,7 +63,13 @@ class ModelConfig:
     # (h, w, l) class mean per class, in the order of classes (3 numbers per class); recomputed
     # from the training labels
     anchor_size: tuple = (1.53, 1.63, 3.88)
-    max_anchors: int = 60000  # cap after the objectness filter (highest probability first)
+    max_anchors: int = 60000  # cap per class after the objectness filter (highest probability first)
+    # beyond the paper: a class on a finer grid (anchor_stride_small) gets the cap times
+    # (anchor_stride / its stride)^2, so every class's cap covers the same ground. With one
+    # cap for all, the 0.25 m pedestrian and cyclist pools of the cpu preset were cut to a tenth
+    # and lost the anchors of two thirds of those objects (docs/results.md, stage recall).
+    # False: every class capped at max_anchors (checkpoints written before this setting)
+    anchor_cap_by_area: bool = True
     # -- RPN
     rpn_roi_size: int = 5
     roi_sampling: int = 2  # RoIAlign sampling points per bin and axis (both stages)
@@ -317,6 +323,13 @@ def class_stride(m, cls: str) -> float:
     return m.anchor_stride_small if cls in SMALL_CLASSES and m.anchor_stride_small > 0 else m.anchor_stride
 
 
+def class_anchor_cap(m, cls: str) -> int:
+    """How many anchors of one class the objectness filter may keep in a frame."""
+    if not m.anchor_cap_by_area:
+        return m.max_anchors
+    return int(round(m.max_anchors * (m.anchor_stride / class_stride(m, cls)) ** 2))
+
+
 def _parse(text: str, current, name: str):
     try:
         if isinstance(current, bool):
@@ -445,6 +458,7 @@ MODEL_RULES = {
                      and all(_is_number(x) and x > 0 for x in v)),
                     "3 numbers > 0 per class ((h, w, l) metres, classes in order)"),
     "max_anchors": _integer(1),
+    "anchor_cap_by_area": _FLAG,
     "rpn_roi_size": _integer(1),
     "roi_sampling": _integer(1),
     "rpn_fc": _integer(1),
@@ -549,12 +563,13 @@ def validate(cfg: Config) -> None:
 # Settings added after checkpoints were first written: a checkpoint that lacks one was
 # trained with this value (not with today's default).
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
-                           "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0},
+                           "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0,
+                           "anchor_cap_by_area": False},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
-INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "roi_sampling", "rpn_nms_iou",
+INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "anchor_cap_by_area", "roi_sampling", "rpn_nms_iou",
                   "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
                   "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",

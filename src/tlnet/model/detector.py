@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torchvision.ops import roi_align
 
-from ..config import ModelConfig, class_sizes, class_stride
+from ..config import ModelConfig, class_anchor_cap, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray
 from . import precision as amp
 from .alignment import align_depth
@@ -233,8 +233,8 @@ class TLNet(nn.Module):
 
     def select_anchors(self, prob: np.ndarray, inp: FrameInput, with_classes: bool = False):
         """Anchors of the frame whose projected-centre cell has objectness >= threshold, at
-        most ``max_anchors`` of each class: (A, 7), and with ``with_classes`` also (A,) the
-        class index of each."""
+        most :func:`~tlnet.config.class_anchor_cap` of each class: (A, 7), and with
+        ``with_classes`` also (A,) the class index of each."""
         cfg = self.cfg
         pool, cells, tiebreak, label = self.anchor_pool(inp)
         if len(pool) == 0:
@@ -245,11 +245,12 @@ class TLNet(nn.Module):
             keep = p >= cfg.objectness_fallback
         idx = np.flatnonzero(keep)
         chosen = []
-        for k in range(len(cfg.classes)):
+        for k, name in enumerate(cfg.classes):
             own = idx[label[idx] == k] if len(cfg.classes) > 1 else idx
-            if len(own) > cfg.max_anchors:
+            cap = class_anchor_cap(cfg, name)
+            if len(own) > cap:
                 # most probable first, ties by the fixed key: the cap never favours near or yaw-0 anchors
-                own = own[np.lexsort((tiebreak[own], -p[own]))[: cfg.max_anchors]]
+                own = own[np.lexsort((tiebreak[own], -p[own]))[:cap]]
             chosen.append(own)
         idx = np.sort(np.concatenate(chosen))
         return (pool[idx], label[idx]) if with_classes else pool[idx]
