@@ -569,8 +569,9 @@ LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_m
 
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
-INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "anchor_cap_by_area", "roi_sampling", "rpn_nms_iou",
-                  "rpn_pre_nms", "rpn_topk", "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
+INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "anchor_cap_by_area",
+                  "roi_sampling", "rpn_nms_iou", "rpn_pre_nms", "rpn_topk",
+                  "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
                   "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
                   "align_rescore", "align_nms_iou", "align_occlusion")
