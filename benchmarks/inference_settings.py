@@ -2,12 +2,14 @@
 
 Usage:
     python benchmarks/inference_settings.py --checkpoint RUN/final.pt --data ROOT [--split val]
-        [--frames N] [--threads N] --variant "name:model.key=v,model.key=v" [--variant ...]
+        [--frames N] [--threads N] [--classes Car,...] --variant "name:model.key=v,model.key=v" [--variant ...]
 
 Every variant (plus ``default``, the checkpoint's own settings) runs over the same
 frames: mean ms/frame of ``model.predict``, the backbone forward timed separately on the
 same inputs (its share is what the rest costs), mean anchors into the RPN, and
-AP_3D at IoU 0.3 and 0.5, AP_BEV at IoU 0.5 and AP_LOC at 1 m, Car moderate R11. Only keys listed in
+AP_3D at IoU 0.3 and 0.5, AP_BEV at IoU 0.5 and AP_LOC at 1 m, moderate R11, of each class of
+``--classes`` (Car; for Pedestrian and Cyclist KITTI's lower IoU 0.25 replaces 0.3), one row
+each. Only keys listed in
 ``tlnet.config.INFERENCE_KEYS`` may change, as with ``tlnet infer --set``. Choose settings
 on frames the final evaluation does not use (e.g. another ``tlnet synth --seed``).
 """
@@ -33,7 +35,14 @@ def parse_variant(text: str) -> tuple:
     return name, [s for s in items.split(",") if s]
 
 
-def run_variant(model, frames, inputs, overrides, base_cfg) -> dict:
+def low_iou(cls: str) -> str:
+    """The lower of the two IoUs the evaluator scores a class at (tlnet.evaluation)."""
+    return "0.3" if cls == "Car" else "0.25"
+
+
+def run_variant(model, frames, inputs, overrides, base_cfg, classes=("Car",)) -> dict:
+    """One variant over the frames: {class: {"ms", "outside", "anchors", "3d03", "3d", "bev",
+    "loc"}} ("3d03" at the class's lower IoU, :func:`low_iou`)."""
     cfg = config_from_dict(base_cfg.to_dict())
     apply_inference_overrides(cfg, overrides)
     model.cfg = cfg.model
@@ -41,11 +50,15 @@ def run_variant(model, frames, inputs, overrides, base_cfg) -> dict:
     anchors = [out["num_anchors"] for out in outs]
     dets = [to_objects(out["boxes"], out["scores"], frame.P2, frame.image_size,
                        [cfg.model.classes[k] for k in out["labels"]]) for frame, out in zip(frames, outs)]
-    ap = evaluate([f.labels for f in frames], dets)["Car"]
+    result = evaluate([f.labels for f in frames], dets, classes=tuple(classes))
     tot, bb = float(np.mean(total)), float(np.mean(backbone))
-    return {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),
-            "3d03": ap["3d"]["0.3"]["R11"]["moderate"], "3d": ap["3d"]["0.5"]["R11"]["moderate"], "bev": ap["bev"]["0.5"]["R11"]["moderate"],
-            "loc": ap["loc"]["1.0"]["R11"]["moderate"]}
+    out = {}
+    for cls in classes:
+        ap = result[cls]
+        out[cls] = {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),
+                    "3d03": ap["3d"][low_iou(cls)]["R11"]["moderate"], "3d": ap["3d"]["0.5"]["R11"]["moderate"],
+                    "bev": ap["bev"]["0.5"]["R11"]["moderate"], "loc": ap["loc"]["1.0"]["R11"]["moderate"]}
+    return out
 
 
 def main() -> None:
@@ -56,21 +69,26 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=0, help="first N frames of the split (0: all)")
     ap.add_argument("--variant", action="append", default=[], help='"name:model.key=v,model.key=v"')
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
+    ap.add_argument("--classes", default="Car", help="comma-separated classes scored (of the model's classes)")
     args = ap.parse_args()
     provenance.use_threads(args.threads)
     model, cfg = load_model(args.checkpoint, "cpu")
+    classes = [c for c in args.classes.split(",") if c]
+    if not classes or any(c not in cfg.model.classes for c in classes):
+        ap.error(f"--classes {args.classes}: the checkpoint's classes are {', '.join(cfg.model.classes)}")
     ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo")
     n = len(ds) if args.frames <= 0 else min(args.frames, len(ds))
     frames = [ds[i] for i in range(n)]
     inputs = [make_input(f, cfg.model) for f in frames]
     print(provenance.describe(model.precision))
     print(f"{args.checkpoint} ({cfg.model.mode}), {n} frames of {args.split}")
-    print("| variant | settings | ms/frame | outside backbone | anchors | AP_3D@0.3 | AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| variant | settings | class | ms/frame | outside backbone | anchors | AP_3D@0.3 (Car) or @0.25 | "
+          "AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, overrides in [("default", [])] + [parse_variant(v) for v in args.variant]:
-        r = run_variant(model, frames, inputs, overrides, cfg)
-        print(f"| {name} | {' '.join(overrides) or '-'} | {r['ms']:.1f} | {r['outside']:.1f} % | {r['anchors']:.0f} | "
-              f"{r['3d03']:.2f} | {r['3d']:.2f} | {r['bev']:.2f} | {r['loc']:.2f} |", flush=True)
+        for cls, r in run_variant(model, frames, inputs, overrides, cfg, classes).items():
+            print(f"| {name} | {' '.join(overrides) or '-'} | {cls} | {r['ms']:.1f} | {r['outside']:.1f} % | "
+                  f"{r['anchors']:.0f} | {r['3d03']:.2f} | {r['3d']:.2f} | {r['bev']:.2f} | {r['loc']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -11,13 +11,14 @@ import pytest
 import torch
 
 from tlnet.cli import main as cli_main
-from tlnet.config import KITTI_MEAN_SIZES, class_anchor_cap, class_sizes, class_stride, make_config
+from tlnet.config import (KITTI_MEAN_SIZES, class_anchor_cap, class_sizes, class_stride, config_from_dict,
+                          make_config)
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import Objects, read_labels, write_labels
 from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 from tlnet.inference import predict_frame
 from tlnet.model.detector import TLNet, make_input
-from tlnet.model.matching import match
+from tlnet.model.matching import match, sample, sample_per_class
 from tlnet.model.postprocess import class_rows, detections
 from tlnet.training import train
 
@@ -116,6 +117,81 @@ def test_an_anchor_matches_ground_truth_of_its_own_class_only():
     assert pos.tolist() == [True, True] and best.tolist() == [0, 1]
 
 
+def _pools(counts):
+    """pos, neg, labels of boxes given per class (n_pos, n_neg, n_neither), class by class."""
+    pos, neg, labels = [], [], []
+    for k, (p, n, x) in enumerate(counts):
+        pos += [True] * p + [False] * (n + x)
+        neg += [False] * p + [True] * n + [False] * x
+        labels += [k] * (p + n + x)
+    return np.array(pos), np.array(neg), np.array(labels)
+
+
+def test_the_rpn_batch_is_shared_equally_by_the_classes():
+    # the cars' pool is a ninth of the anchors: one draw gives cars a ninth of the negatives
+    pos, neg, labels = _pools([(10, 1000, 5), (1, 4000, 0), (0, 4000, 0)])
+    p, n = sample_per_class(pos, neg, labels, 256, 0.5, np.random.default_rng(0))
+    # by hand: shares 86, 85, 85 (256 = 3 * 85 + 1, the remainder to the first class);
+    # positives 10 (<= 43), 1, 0; negatives fill each share: 76, 84, 85
+    assert np.bincount(labels[p], minlength=3).tolist() == [10, 1, 0]
+    assert np.bincount(labels[n], minlength=3).tolist() == [76, 84, 85]
+    assert pos[p].all() and neg[n].all() and len(set(p) | set(n)) == 256
+    assert p.tolist() == sorted(p.tolist()) and n.tolist() == sorted(n.tolist())
+    # one draw over all anchors: 11 positives, 245 negatives spread by the pools' sizes
+    p1, n1 = sample(pos, neg, 256, 0.5, np.random.default_rng(0))
+    cars = np.bincount(labels[n1], minlength=3)[0]
+    assert len(p1) == 11 and len(n1) == 245 and cars < 76 / 2  # expected 245 / 9 = 27
+
+
+def test_a_class_without_boxes_to_train_gets_no_share_and_a_short_pool_stays_short():
+    # class 1 has only boxes in between (neither positive nor negative): two shares of 15
+    pos, neg, labels = _pools([(2, 100, 0), (0, 0, 7), (0, 100, 0)])
+    p, n = sample_per_class(pos, neg, labels, 30, 0.5, np.random.default_rng(1))
+    assert np.bincount(labels[p], minlength=3).tolist() == [2, 0, 0]
+    assert np.bincount(labels[n], minlength=3).tolist() == [13, 0, 15]
+    # a class that cannot fill its share leaves it empty (10 + 10 + 4: a smaller batch)
+    pos, neg, labels = _pools([(0, 50, 0), (0, 50, 0), (1, 3, 0)])
+    p, n = sample_per_class(pos, neg, labels, 30, 0.5, np.random.default_rng(2))
+    assert np.bincount(labels[p], minlength=3).tolist() == [0, 0, 1]
+    assert np.bincount(labels[n], minlength=3).tolist() == [10, 10, 3]
+    # nothing to train at all
+    p, n = sample_per_class(np.zeros(4, bool), np.zeros(4, bool), np.zeros(4, int), 30, 0.5, np.random.default_rng(3))
+    assert len(p) == 0 and len(n) == 0
+
+
+def test_one_class_samples_exactly_as_one_draw():
+    pos, neg, labels = _pools([(40, 900, 20)])
+    a = sample_per_class(pos, neg, labels, 64, 0.25, np.random.default_rng(7))
+    b = sample(pos, neg, 64, 0.25, np.random.default_rng(7))
+    assert [x.tolist() for x in a] == [x.tolist() for x in b]
+
+
+def test_the_model_draws_its_rpn_batch_by_its_setting():
+    pos, neg, labels = _pools([(10, 1000, 5), (1, 4000, 0), (0, 4000, 0)])
+
+    def draw(*overrides):
+        model = TLNet(make_config("tiny", list(overrides)).model)
+        return [x.tolist() for x in model.sample_rpn(pos, neg, labels, np.random.default_rng(5))]
+
+    b = make_config("tiny").model.rpn_batch
+    f = make_config("tiny").model.rpn_pos_fraction
+    per_class = [x.tolist() for x in sample_per_class(pos, neg, labels, b, f, np.random.default_rng(5))]
+    one = [x.tolist() for x in sample(pos, neg, b, f, np.random.default_rng(5))]
+    assert per_class != one
+    assert draw(THREE) == per_class
+    assert draw(THREE, "model.rpn_sample_per_class=false") == one
+    assert draw() == one  # a Car-only model draws once, whatever the setting
+
+
+def test_per_class_rpn_sampling_is_on_and_older_checkpoints_keep_one_draw():
+    cfg = make_config("cpu", [THREE])
+    assert cfg.model.rpn_sample_per_class is True
+    d = cfg.to_dict()
+    del d["model"]["rpn_sample_per_class"]
+    assert config_from_dict(d).model.rpn_sample_per_class is False
+    assert make_config("cpu", [THREE, "model.rpn_sample_per_class=false"]).model.rpn_sample_per_class is False
+
+
 def test_class_rows_take_each_rows_block():
     x = torch.arange(2 * 3 * 6, dtype=torch.float32).view(2, 18)
     out = class_rows(x, [2, 0], 6)
@@ -187,7 +263,9 @@ def test_the_refinement_learns_the_class_of_each_box(scene):
     assert own.tolist() == [0, 0, 1, 2]
     before = class_probs()
     for it in range(60):
-        loss = sum(model.forward_train(inp, 3, np.random.default_rng(it)).values())
+        # the refinement's own terms: what the RPN's sample draws does not steer the result
+        loss = sum(v for k, v in model.forward_train(inp, 3, np.random.default_rng(it)).items()
+                   if k.startswith("refine"))
         opt.zero_grad()
         loss.backward()
         opt.step()

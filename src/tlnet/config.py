@@ -78,6 +78,13 @@ class ModelConfig:
     rpn_neg_iou: float = 0.4  # and below this for negatives
     rpn_batch: int = 512
     rpn_pos_fraction: float = 0.5
+    # beyond the paper (models of several classes): the RPN's mini-batch is shared equally
+    # by the classes that have anchors in the frame, each balanced on its own. Drawn from
+    # all anchors at once, the negatives follow the anchor counts: with the caps by area the
+    # pedestrian and cyclist pools are four times the car pool and left cars a tenth of the
+    # negatives (docs/results.md). False: one draw over all anchors (checkpoints written
+    # before this setting)
+    rpn_sample_per_class: bool = True
     rpn_nms_iou: float = 0.8
     rpn_pre_nms: int = 6000  # best-scoring boxes entering the RPN NMS
     rpn_topk: int = 1024  # K proposals, training and inference (paper)
@@ -459,6 +466,7 @@ MODEL_RULES = {
                     "3 numbers > 0 per class ((h, w, l) metres, classes in order)"),
     "max_anchors": _integer(1),
     "anchor_cap_by_area": _FLAG,
+    "rpn_sample_per_class": _FLAG,
     "rpn_roi_size": _integer(1),
     "roi_sampling": _integer(1),
     "rpn_fc": _integer(1),
@@ -564,7 +572,7 @@ def validate(cfg: Config) -> None:
 # trained with this value (not with today's default).
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
                            "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0,
-                           "anchor_cap_by_area": False},
+                           "anchor_cap_by_area": False, "rpn_sample_per_class": False},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones

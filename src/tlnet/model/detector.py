@@ -47,7 +47,7 @@ from .heads import RefineHead, RPNHead
 from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
-from .matching import match, sample
+from .matching import match, sample, sample_per_class
 from .postprocess import class_nms, class_rows, detections, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
@@ -337,7 +337,7 @@ class TLNet(nn.Module):
             # an anchor learns the objects of its own class (its size is that class's mean)
             pos, neg, best = match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
                                    box_labels=anchor_labels, gt_labels=gt_labels)
-            pos_idx, neg_idx = sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
+            pos_idx, neg_idx = self.sample_rpn(pos, neg, anchor_labels, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # every anchor is projected once; the sampled ones and (stage 3) all of them are cropped
             rois = self.project_rois(anchors, inp)
@@ -403,6 +403,14 @@ class TLNet(nn.Module):
             else:
                 losses.update(refine_box=zero, refine_ori=zero)
         return losses
+
+    def sample_rpn(self, pos: np.ndarray, neg: np.ndarray, anchor_labels: np.ndarray, rng) -> tuple:
+        """The RPN's training mini-batch among (A,) anchors: (positive indices, negative
+        indices), per class where ``rpn_sample_per_class`` holds and the model has several."""
+        cfg = self.cfg
+        if cfg.rpn_sample_per_class and len(cfg.classes) > 1:
+            return sample_per_class(pos, neg, anchor_labels, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
+        return sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
 
     def depth_jitter(self, gt: np.ndarray, inp: FrameInput, rng: np.random.Generator) -> tuple:
         """Training proposals that are ground truths at the wrong depth: ``refine_jitter_copies``

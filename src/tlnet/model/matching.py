@@ -51,3 +51,28 @@ def sample(pos: np.ndarray, neg: np.ndarray, batch: int, fraction: float, rng) -
     n_neg = min(len(neg_idx), batch - n_pos)
     neg_idx = rng.choice(neg_idx, n_neg, replace=False) if n_neg < len(neg_idx) else neg_idx
     return np.sort(pos_idx), np.sort(neg_idx)
+
+
+def sample_per_class(pos: np.ndarray, neg: np.ndarray, labels: np.ndarray, batch: int, fraction: float,
+                     rng) -> tuple:
+    """:func:`sample` class by class: the (N,) ``labels`` classes that have any positive or
+    negative box share ``batch`` equally (the first ``batch mod n`` classes get one more),
+    and each share is balanced on its own. Returns (positive indices, negative indices),
+    each sorted, at most ``batch`` in all.
+
+    Why: drawn from all boxes at once, the negatives of each class follow its box count, so
+    a class with few anchors among many (cars among the finer pedestrian and cyclist grids)
+    would see few negatives. A share that a class cannot fill stays empty: the mini-batch is
+    then smaller, never refilled with another class."""
+    labels = np.asarray(labels)
+    classes = [k for k in np.unique(labels) if (pos[labels == k]).any() or (neg[labels == k]).any()]
+    if not classes:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    shares = [batch // len(classes) + (i < batch % len(classes)) for i in range(len(classes))]
+    pos_out, neg_out = [], []
+    for k, share in zip(classes, shares):
+        mine = labels == k
+        p, n = sample(pos & mine, neg & mine, share, fraction, rng)
+        pos_out.append(p)
+        neg_out.append(n)
+    return np.sort(np.concatenate(pos_out)), np.sort(np.concatenate(neg_out))

@@ -1,0 +1,72 @@
+"""What the RPN trains on: each class's share of a trained model's RPN mini-batch.
+
+    python benchmarks/rpn_sample_mix.py --checkpoint RUN/final.pt --data ROOT [--split train]
+        [--frames 40] [--threads N] [--set model.rpn_sample_per_class=false ...]
+
+For the first N frames of the split, the anchors the model's objectness keeps, matched to
+the ground truth as in training (an anchor learns the objects of its own class), and one
+mini-batch drawn as the training's RPN step draws it (``TLNet.sample_rpn``, seeded per
+frame). Prints per class and per frame: the ground truths, the anchors kept, their
+positives and negatives, and the positives and negatives of the mini-batch. ``--set``
+takes any model setting (not only inference ones): the draw of another sampling rule on
+the same anchors.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from tlnet import provenance
+from tlnet.config import apply_override, validate
+from tlnet.data.dataset import KittiDataset
+from tlnet.inference import load_model
+from tlnet.model.detector import make_input
+from tlnet.model.matching import match
+
+COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="model.KEY=value")
+    args = ap.parse_args()
+    provenance.use_threads(args.threads)
+    model, cfg = load_model(args.checkpoint, "cpu", [])
+    for item in args.overrides:
+        apply_override(cfg, item)
+    validate(cfg)
+    model.cfg = m = cfg.model
+    ds = KittiDataset(args.data, args.split, stereo=m.mode == "stereo")
+    n = min(args.frames, len(ds))
+    tot = np.zeros((len(m.classes), len(COLUMNS)))
+    for i in range(n):
+        inp = make_input(ds[i], m)
+        with torch.no_grad():
+            _, _, obj = model.features([inp])
+        prob = torch.softmax(obj[0].float(), 0)[1].cpu().numpy()
+        anchors, labels = model.select_anchors(prob, inp, with_classes=True)
+        pos, neg, _ = match(anchors, inp.gt_boxes, m.rpn_pos_iou, m.rpn_neg_iou, keep_best=True,
+                            box_labels=labels, gt_labels=inp.gt_labels)
+        p, q = model.sample_rpn(pos, neg, labels, np.random.default_rng(i))
+        for k in range(len(m.classes)):
+            mine = labels == k
+            tot[k] += [(inp.gt_labels == k).sum(), mine.sum(), (pos & mine).sum(), (neg & mine).sum(),
+                       (labels[p] == k).sum(), (labels[q] == k).sum()]
+    print(f"{args.checkpoint}: {n} frames of {args.split}, rpn_batch {m.rpn_batch}, rpn_pos_fraction "
+          f"{m.rpn_pos_fraction}, rpn_sample_per_class {m.rpn_sample_per_class}; per frame:")
+    print("| class | " + " | ".join(COLUMNS) + " |")
+    print("|---" * (len(COLUMNS) + 1) + "|")
+    for k, c in enumerate(m.classes):
+        print(f"| {c} | " + " | ".join(f"{v / max(n, 1):.1f}" for v in tot[k]) + " |")
+
+
+if __name__ == "__main__":
+    main()
