@@ -33,7 +33,6 @@ import argparse
 import numpy as np
 
 from tlnet import provenance
-from tlnet.config import apply_inference_overrides, config_from_dict
 from tlnet.data.dataset import KittiDataset
 from tlnet.evaluation.kitti import objects_in_difficulty
 from tlnet.geometry import iou_bev
@@ -41,9 +40,6 @@ from tlnet.inference import load_model
 from tlnet.model.detector import make_input
 
 STAGES = ("pool", "anchors", "proposals", "refined", "detections", "dets >= 0.3")
-# the refinement's boxes for every proposal: no final NMS, top K, threshold or alignment
-EVERY_BOX = ("model.final_nms_iou=1.0", "model.final_topk=1000000", "model.score_threshold=0",
-             "model.stereo_align=false", "model.final_vote_iou=0", "model.refine_iterate=off")
 IOUS = {"Car": (0.3, 0.5, 0.7), "Pedestrian": (0.25, 0.5), "Cyclist": (0.25, 0.5)}
 NEAR = 4.0  # m: a box whose centre is farther than this overlaps the object by IoU ~0 at most
 
@@ -73,8 +69,6 @@ def main() -> None:
     provenance.use_threads(args.threads)
     model, cfg = load_model(args.checkpoint, "cpu", args.overrides)
     classes = list(cfg.model.classes)
-    every = config_from_dict(cfg.to_dict())
-    apply_inference_overrides(every, EVERY_BOX)
     print(provenance.describe(model.precision))
     ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo")
     n = len(ds) if args.frames <= 0 else min(args.frames, len(ds))
@@ -84,17 +78,12 @@ def main() -> None:
         frame = ds[i]
         inp = make_input(frame, cfg.model)
         out = model.predict(inp)
-        model.cfg = every.model
-        try:
-            refined = model.predict(inp)
-        finally:
-            model.cfg = cfg.model
         pool, _, _, pool_label = model.anchor_pool(inp)
         anchors, anchor_label = model.select_anchors(out["objectness"], inp, with_classes=True)
         counts["pool"] += len(pool)
         counts["anchors"] += len(anchors)
         counts["proposals"] += len(out["proposals"])
-        counts["refined"] += len(refined["boxes"])
+        counts["refined"] += len(out["refined_boxes"])
         counts["detections"] += len(out["boxes"])
         for k, c in enumerate(classes):
             objs = frame.labels.of_type(c)
@@ -104,7 +93,7 @@ def main() -> None:
             own = out["labels"] == k
             strong = own & (out["scores"] >= 0.3)
             for stage, boxes in (("pool", pool[pool_label == k]), ("anchors", anchors[anchor_label == k]),
-                                 ("proposals", out["proposals"]), ("refined", refined["boxes"][refined["labels"] == k]),
+                                 ("proposals", out["proposals"]), ("refined", out["refined_boxes"][out["refined_labels"] == k]),
                                  ("detections", out["boxes"][own]),
                                  ("dets >= 0.3", out["boxes"][strong])):
                 best[c][stage].append(best_iou(gt, boxes))

@@ -415,6 +415,10 @@ def test_a_second_refinement_pass_scores_the_boxes_it_outputs(scene, mode):
         cfg.refine_iterate = "box"
         moved = model.predict(inp)
     assert len(props) > 1 and len(again["boxes"]) > 0
+    # the stage output: the first pass's boxes of every proposal, before any NMS (all modes)
+    for out in (plain, again, moved):
+        np.testing.assert_array_equal(out["refined_boxes"], first[0])
+        np.testing.assert_array_equal(out["refined_labels"], first[2])
     for b in plain["boxes"]:  # "off": the plain detections are first-pass boxes too
         assert np.abs(first[0] - b).max(axis=1).min() < 1e-9
     # every output box is one of the first pass's boxes, scored by the head on that box

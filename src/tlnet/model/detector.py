@@ -48,7 +48,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample, sample_per_class
-from .postprocess import class_nms, class_rows, detections, nms_topk, proposals, refined_boxes, select
+from .postprocess import class_nms, class_rows, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -291,8 +291,10 @@ class TLNet(nn.Module):
     @torch.no_grad()
     def predict(self, inp: FrameInput) -> dict:
         """Detections of one frame: dict of boxes (N, 7), scores (N,), labels (N,) (class
-        indices into cfg.classes), and the stage outputs (objectness probabilities, number of
-        anchors, proposals)."""
+        indices into cfg.classes), and the stage outputs: objectness probabilities, number of
+        anchors, proposals (K, 7), and ``refined_boxes`` (C * K, 7) with ``refined_labels``
+        (C * K,): every proposal after the (first) refinement's regression for every class,
+        before the final NMS, threshold and alignment."""
         return self.detect([inp])[0]
 
     # ------------------------------------------------------------------ training
@@ -463,7 +465,8 @@ class TLNet(nn.Module):
             prob = torch.softmax(obj_logits, 0)[1].cpu().numpy()
             anchors, anchor_labels = self.select_anchors(prob, inp, with_classes=True)
         empty = {"boxes": np.zeros((0, 7)), "scores": np.zeros(0), "labels": np.zeros(0, np.int64),
-                 "objectness": prob, "num_anchors": len(anchors), "proposals": np.zeros((0, 7))}
+                 "objectness": prob, "num_anchors": len(anchors), "proposals": np.zeros((0, 7)),
+                 "refined_boxes": np.zeros((0, 7)), "refined_labels": np.zeros(0, np.int64)}
         if len(anchors) == 0:
             return empty
         with self._part("RPN RoIAlign (+ fusion)"):
@@ -478,12 +481,13 @@ class TLNet(nn.Module):
             x = self.roi_features(ref_map, props, inp, "refine")
         with self._part("refinement head + decoding + NMS"):
             cls, box, ori = self.run_head(self.refine, x)
+            refined = refined_boxes(props, cls, box, ori, cfg)
             if cfg.refine_iterate == "off":
-                boxes, scores, labels = detections(props, cls, box, ori, cfg)
+                boxes, scores, labels = select(*refined, cfg)
         if cfg.refine_iterate != "off":
             # every class's box of every proposal is cropped again (C * K RoIs)
             with self._part("second refinement pass + decoding + NMS"):
-                boxes, scores, labels = self.refine_again(refined_boxes(props, cls, box, ori, cfg), ref_map, inp)
+                boxes, scores, labels = self.refine_again(refined, ref_map, inp)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):
                 aligned = self.align(boxes, inp)
@@ -497,4 +501,4 @@ class TLNet(nn.Module):
                     np.argsort(-scores, kind="stable")
                 boxes, scores, labels = boxes[order], scores[order], labels[order]
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
-                "proposals": props}
+                "proposals": props, "refined_boxes": refined[0], "refined_labels": refined[2]}
