@@ -4,7 +4,7 @@
         [--frames 40] [--threads N] [--set model.rpn_sample_per_class=false ...]
 
 For the first N frames of the split, the anchors the model's objectness keeps, matched to
-the ground truth as in training (an anchor learns the objects of its own class), and one
+the ground truth as in training (``TLNet.match_rpn``), and one
 mini-batch drawn as the training's RPN step draws it (``TLNet.sample_rpn``, seeded per
 frame). Prints per class and per frame: the ground truths, the anchors kept, their
 positives and negatives, and the positives and negatives of the mini-batch. ``--set``
@@ -24,7 +24,6 @@ from tlnet.config import apply_override, validate
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
 from tlnet.model.detector import make_input
-from tlnet.model.matching import match
 
 COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
 
@@ -53,8 +52,7 @@ def main() -> None:
             _, _, obj = model.features([inp])
         prob = torch.softmax(obj[0].float(), 0)[1].cpu().numpy()
         anchors, labels = model.select_anchors(prob, inp, with_classes=True)
-        pos, neg, _ = match(anchors, inp.gt_boxes, m.rpn_pos_iou, m.rpn_neg_iou, keep_best=True,
-                            box_labels=labels, gt_labels=inp.gt_labels)
+        pos, neg, _ = model.match_rpn(anchors, labels, inp.gt_boxes, inp.gt_labels)
         p, q = model.sample_rpn(pos, neg, labels, np.random.default_rng(i))
         for k in range(len(m.classes)):
             mine = labels == k

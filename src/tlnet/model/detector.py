@@ -336,9 +336,7 @@ class TLNet(nn.Module):
                 if stage >= 3:
                     losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
                 return losses
-            # an anchor learns the objects of its own class (its size is that class's mean)
-            pos, neg, best = match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
-                                   box_labels=anchor_labels, gt_labels=gt_labels)
+            pos, neg, best = self.match_rpn(anchors, anchor_labels, gt, gt_labels)
             pos_idx, neg_idx = self.sample_rpn(pos, neg, anchor_labels, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # every anchor is projected once; the sampled ones and (stage 3) all of them are cropped
@@ -405,6 +403,14 @@ class TLNet(nn.Module):
             else:
                 losses.update(refine_box=zero, refine_ori=zero)
         return losses
+
+    def match_rpn(self, anchors: np.ndarray, anchor_labels: np.ndarray, gt: np.ndarray, gt_labels: np.ndarray) -> tuple:
+        """The RPN's targets of (A, 7) anchors of classes (A,) against (G, 7) ground truths of
+        classes (G,): :func:`match`'s (pos, neg, best). An anchor learns the objects of its own
+        class (its size is that class's mean); each object keeps its best anchor."""
+        cfg = self.cfg
+        return match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
+                     box_labels=anchor_labels, gt_labels=gt_labels)
 
     def sample_rpn(self, pos: np.ndarray, neg: np.ndarray, anchor_labels: np.ndarray, rng) -> tuple:
         """The RPN's training mini-batch among (A,) anchors: (positive indices, negative
