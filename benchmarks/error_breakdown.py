@@ -2,9 +2,12 @@
 
 Usage:
     python benchmarks/error_breakdown.py --data ROOT --results DIR [--split val] [--metric 3d --iou 0.5]
+        [--class Pedestrian] [--radius 1.0]
 
-Each detection is matched to the nearest ground-truth Car of its frame in bird's-eye view
-(centre distance < 2 m); for matched detections the yaw, the size, the depth, the lateral
+Each detection of the class (Car by default) is matched to the nearest ground truth of that
+class in its frame in bird's-eye view (centre distance < 2 m for cars, 1 m for pedestrians and
+cyclists, whose boxes are a quarter as long); detections of other classes are left as they are.
+For matched detections the yaw, the size, the depth, the lateral
 position, the height, some of them together or all of the box is replaced by the ground
 truth's, and the AP is recomputed (moderate, R11). The gain of each row tells which error
 costs most. Also prints median errors of the matched detections per depth range, and how
@@ -34,31 +37,37 @@ def _bev_distance(det, gt) -> np.ndarray:
     return np.hypot(det.boxes[:, None, 0] - gt.boxes[None, :, 0], det.boxes[:, None, 2] - gt.boxes[None, :, 2])
 
 
-def _nearest(det, gt):
-    d = _bev_distance(det, gt)
-    j = d.argmin(axis=1)
-    return j, d[np.arange(len(det.boxes)), j] < 2.0
+def default_radius(cls: str) -> float:
+    """Matching radius (m): 2 m for a car; 1 m for the classes whose boxes are under 2 m long."""
+    return 2.0 if cls in ("Car", "Van", "Truck", "Tram") else 1.0
 
 
-def with_truth(gts: list, dets: list, fields) -> list:
-    """Copies of the detections of each frame whose matched ones (nearest ground-truth Car
-    within 2 m in BEV) take the ground truth's ``fields`` ("yaw", "size", "z", "x", "y")."""
+def with_truth(gts: list, dets: list, fields, cls: str = "Car", radius: float = 2.0) -> list:
+    """Copies of the detections of each frame whose ``cls`` ones matched to a ground truth of
+    ``cls`` (the nearest within ``radius`` m in BEV) take its ``fields`` ("yaw", "size", "z",
+    "x", "y"). Detections of other classes are copied unchanged."""
     fixed = []
     for gt, det in zip(gts, dets):
-        det, cars = copy.deepcopy(det), gt.of_type("Car")
-        if len(det.boxes) and len(cars.boxes) and fields:
-            j, ok = _nearest(det, cars)
-            src = cars.boxes[j[ok]]
+        det, same = copy.deepcopy(det), gt.of_type(cls)
+        mine = np.flatnonzero(np.array([t == cls for t in det.types], dtype=bool))
+        if len(mine) and len(same.boxes) and fields:
+            d = _bev_distance(det.select(mine), same)
+            j = d.argmin(axis=1)
+            ok = d[np.arange(len(mine)), j] < radius
+            rows, src = mine[ok], same.boxes[j[ok]]
             for name, cols in FIELDS.items():
                 if name in fields:
-                    det.boxes[np.ix_(ok, cols)] = src[:, cols]
+                    det.boxes[np.ix_(rows, cols)] = src[:, cols]
         fixed.append(det)
     return fixed
 
 
-def breakdown(gts: list, dets: list, metric: str = "3d", iou: str = "0.5") -> dict:
-    """{variant: Car AP (moderate, R11)} of the detections with each VARIANTS' fields made true."""
-    return {name: evaluate(gts, with_truth(gts, dets, fields))["Car"][metric][iou]["R11"]["moderate"]
+def breakdown(gts: list, dets: list, metric: str = "3d", iou: str = "0.5", cls: str = "Car",
+              radius: float | None = None) -> dict:
+    """{variant: ``cls`` AP (moderate, R11)} of the detections with each VARIANTS' fields made
+    true (``radius`` defaults to :func:`default_radius`)."""
+    r = default_radius(cls) if radius is None else radius
+    return {name: evaluate(gts, with_truth(gts, dets, fields, cls, r), (cls,))[cls][metric][iou]["R11"]["moderate"]
             for name, fields in VARIANTS.items()}
 
 
@@ -68,28 +77,35 @@ def main() -> None:
     ap.add_argument("--results", required=True)
     ap.add_argument("--split", default="val")
     ap.add_argument("--metric", default="3d", choices=("3d", "bev"))
-    ap.add_argument("--iou", default="0.5")
+    ap.add_argument("--iou", default="0.5", help="a threshold the evaluator has for the class "
+                    "(Car: 0.3/0.5/0.7; Pedestrian, Cyclist: 0.25/0.5)")
+    ap.add_argument("--class", dest="cls", default="Car")
+    ap.add_argument("--radius", type=float, default=None, help="matching radius in m "
+                    "(default 2 for cars, 1 for the small classes)")
     args = ap.parse_args()
+    radius = default_radius(args.cls) if args.radius is None else args.radius
     ds = KittiDataset(args.data, args.split)
     gts = [ds.labels(fid) for fid in ds.ids]
     dets = [read_labels(f"{args.results}/{fid}.txt", require_score=True) for fid in ds.ids]
-    print(f"AP_{args.metric.upper()}@{args.iou} moderate R11, {len(ds)} frames")
-    for name, ap_value in breakdown(gts, dets, args.metric, args.iou).items():
+    print(f"{args.cls} AP_{args.metric.upper()}@{args.iou} moderate R11, {len(ds)} frames, "
+          f"matched within {radius:g} m")
+    for name, ap_value in breakdown(gts, dets, args.metric, args.iou, args.cls, radius).items():
         print(f"  {name:34s} {ap_value:6.2f}")
     rows = []
     for gt, det in zip(gts, dets):
-        cars = gt.of_type("Car")
+        cars, det = gt.of_type(args.cls), det.of_type(args.cls)
         if not len(det.boxes) or not len(cars.boxes):
             continue
         d = _bev_distance(det, cars)
         i = d.argmin(axis=0)
-        ok = d[i, np.arange(len(cars.boxes))] < 2.0
+        ok = d[i, np.arange(len(cars.boxes))] < radius
         for g, k in zip(np.flatnonzero(ok), i[ok]):
             p, t = det.boxes[k], cars.boxes[g]
             yaw = abs((p[6] - t[6] + np.pi / 2) % np.pi - np.pi / 2)  # axis error, heading flips ignored
             rows.append((t[2], abs(p[2] - t[2]), abs(p[0] - t[0]), np.degrees(yaw), abs(p[5] - t[5])))
     r = np.array(rows).reshape(-1, 5)
-    print("matched cars (nearest detection within 2 m): median |dz| m, |dx| m, yaw-axis error deg, |dl| m")
+    print(f"matched {args.cls} (nearest detection within {radius:g} m): median |dz| m, |dx| m, "
+          "yaw-axis error deg, |dl| m")
     for lo in range(0, 70, 10):
         m = (r[:, 0] >= lo) & (r[:, 0] < lo + 10)
         if m.any():
@@ -101,7 +117,7 @@ def main() -> None:
         near = r[:, 0] < 30
         share = [np.mean(r[m, 3] > 30) if m.any() else float("nan") for m in (near, ~near)]
         print(f"  all: n {len(r)}  median yaw {np.median(r[:, 3]):.1f} deg; yaw-axis error > 30 deg: "
-              f"{share[0]:.2f} of cars within 30 m, {share[1]:.2f} beyond (random headings: 0.67)")
+              f"{share[0]:.2f} within 30 m, {share[1]:.2f} beyond (random headings: 0.67)")
 
 
 if __name__ == "__main__":

@@ -133,3 +133,45 @@ def test_error_breakdown_makes_each_field_true_on_its_own():
     assert ap["true box (score and recall only)"] == pytest.approx(100.0)
     assert len(set(round(v, 6) for v in ap.values())) >= 7  # the variants really differ
     assert dets[0].boxes[0, 6] == pytest.approx(0.2 + np.pi / 2)  # the detections given are left as they were
+
+
+
+def test_error_breakdown_of_another_class_leaves_the_cars_alone():
+    # 50 frames, a car and a pedestrian each; the pedestrian's detection is 0.5 m too far
+    # (BEV IoU (0.66 - 0.5) / (0.66 + 0.5) = 0.14 < 0.5), the car's is turned 90 degrees.
+    # With --class Pedestrian only the pedestrians' depth is made true: their AP goes from 0
+    # to that of perfect boxes, the cars keep their (wrong) yaw. A detection 1.5 m away is
+    # matched only with a radius above 1.5 m (the small classes' default is 1 m)
+    from tlnet.data.kitti import Objects
+    from tlnet.evaluation import evaluate
+
+    eb = _load("error_breakdown")
+    P2 = make_calib()["P2"]
+    gts, dets, far = [], [], []
+    for k in range(50):
+        boxes = np.array([[-4.0, 1.6, 12.0 + 0.5 * k, 1.5, 1.6, 3.9, 0.0],
+                          [3.0, 1.6, 10.0 + 0.4 * k, 1.76, 0.66, 0.84, 0.0]])
+        one = dict(types=["Car", "Pedestrian"], truncated=np.zeros(2), occluded=np.zeros(2, np.int64),
+                   alpha=np.zeros(2), box2d=project_box3d_to_2d(boxes, P2)[0])
+        gts.append(Objects(boxes=boxes, **one))
+        det = boxes.copy()
+        det[0, 6] += np.pi / 2
+        det[1, 2] += 0.5
+        dets.append(Objects(boxes=det, score=np.array([0.9, 0.9 - 0.01 * k]), **one))
+        moved = boxes.copy()
+        moved[1, 2] += 1.5
+        far.append(Objects(boxes=moved, score=np.array([0.9, 0.9 - 0.01 * k]), **one))
+    ap = eb.breakdown(gts, dets, "bev", "0.5", cls="Pedestrian")
+    truths = [Objects(boxes=g.boxes.copy(), score=d.score, types=g.types, truncated=g.truncated,
+                      occluded=g.occluded, alpha=g.alpha, box2d=g.box2d) for g, d in zip(gts, dets)]
+    perfect = evaluate(gts, truths, ("Pedestrian",))
+    assert ap["as predicted"] == 0.0
+    assert ap["true depth"] == pytest.approx(perfect["Pedestrian"]["bev"]["0.5"]["R11"]["moderate"]) and ap["true depth"] > 90
+    assert ap["true yaw"] == 0.0  # the pedestrians' yaw was right already
+    fixed = eb.with_truth(gts, dets, ("yaw", "z"), "Pedestrian", 1.0)
+    for f, d, g in zip(fixed, dets, gts):
+        np.testing.assert_array_equal(f.boxes[0], d.boxes[0])  # the car: as detected
+        np.testing.assert_array_equal(f.boxes[1], g.boxes[1])
+    assert eb.default_radius("Pedestrian") == 1.0 and eb.default_radius("Car") == 2.0
+    assert eb.breakdown(gts, far, "bev", "0.5", cls="Pedestrian")["true depth"] == 0.0
+    assert eb.breakdown(gts, far, "bev", "0.5", cls="Pedestrian", radius=1.6)["true depth"] > 90

@@ -130,6 +130,8 @@ BAD_VALUES = [
     ("model.refine_iterate=twice", "model.refine_iterate must be one of off, score, box, got 'twice'"),
     ("model.refine_jitter_copies=-1", "model.refine_jitter_copies must be an integer >= 0"),
     ("model.refine_depth_jitter=-0.5", "model.refine_depth_jitter must be a number >= 0"),
+    ("model.refine_gt_copies=-2", "model.refine_gt_copies must be an integer >= 0"),
+    ("model.refine_gt_shift=1.5", "model.refine_gt_shift must be in [0, 1], got 1.5"),
     ("model.coherence_pool=1,1,1", "model.coherence_pool must be 2 integers >= 1"),
     ("model.orientation=yaw", "model.orientation must be one of local, global, got 'yaw'"),
     ("train.lr=-1", "train.lr must be a number > 0, got -1.0"),

@@ -345,6 +345,72 @@ def test_depth_jitter_slides_ground_truths_along_the_left_ray(scene):
     assert len(none.depth_jitter(inp.gt_boxes, inp, np.random.default_rng(0))[0]) == 0
 
 
+class _TopOfRange:
+    """A generator stand-in whose every uniform draw is the top of its range."""
+
+    def uniform(self, lo, hi, size):
+        return np.broadcast_to(np.asarray(hi, float), np.atleast_1d(size)).copy()
+
+
+def test_gt_copies_move_each_box_in_its_own_frame_hand_computed():
+    # s = 0.25: along the heading by 0.25 x l = 1 m, across by 0.25 x w = 0.5 m, sizes x 1.1,
+    # heading + 15 degrees. ry = 0 (length along +x): x + 1, z + 0.5. ry = -pi/2 (heading +z):
+    # the length axis is +z, the width axis -x: x - 0.5, z + 1
+    model = TLNet(make_config("tiny", ["model.refine_gt_copies=2", "model.refine_gt_shift=0.25"]).model)
+    gt = np.array([[0.0, 1.6, 10.0, 1.5, 2.0, 4.0, 0.0],
+                   [0.0, 1.6, 20.0, 1.5, 2.0, 4.0, -np.pi / 2]])
+    out = model.gt_copies(gt, _TopOfRange())
+    assert out.shape == (4, 7)
+    np.testing.assert_allclose(out[:2, [0, 1, 2]], [[1.0, 1.6, 10.5]] * 2, atol=1e-12)
+    np.testing.assert_allclose(out[2:, [0, 1, 2]], [[-0.5, 1.6, 21.0]] * 2, atol=1e-12)
+    np.testing.assert_allclose(out[:, 3:6], np.tile([1.65, 2.2, 4.4], (4, 1)))
+    np.testing.assert_allclose(out[:, 6], [np.pi / 12] * 2 + [-np.pi / 2 + np.pi / 12] * 2)
+    np.testing.assert_array_equal(gt[1], [0.0, 1.6, 20.0, 1.5, 2.0, 4.0, -np.pi / 2])  # input untouched
+
+
+def test_gt_copies_join_the_refinement_proposals_only_when_asked(scene, monkeypatch):
+    # the refinement's match receives the proposals, the ground truths and then the copies;
+    # each copy lies within its bounds around its ground truth; 0 copies: nothing added and
+    # the same random draws as before the setting existed
+    import tlnet.model.detector as det
+
+    seen = []
+
+    def spy(boxes, gt, pos_iou, *args, **kw):
+        if "box_labels" not in kw:  # the refinement's call (the RPN's passes the anchor classes)
+            seen.append((boxes.copy(), gt.copy()))
+        return real(boxes, gt, pos_iou, *args, **kw)
+
+    real = det.match
+    monkeypatch.setattr(det, "match", spy)
+    ds = KittiDataset(scene, "train", stereo=True)
+    counts, losses = {}, {}
+    for copies in (0, 3):
+        cfg = make_config("tiny", ["model.refine_jitter_copies=0", f"model.refine_gt_copies={copies}",
+                                   "model.refine_gt_shift=0.2"])
+        torch.manual_seed(0)
+        model = TLNet(cfg.model)
+        model.train()
+        seen.clear()
+        out = model.forward_train(make_input(ds[0], cfg.model), 3, np.random.default_rng(0))
+        losses[copies] = {k: float(v.detach()) for k, v in out.items()}
+        (boxes, gt), = seen
+        counts[copies] = len(boxes)
+        if copies:
+            extra = boxes[-3 * len(gt):]
+            src = gt[np.repeat(np.arange(len(gt)), 3)]
+            # centre moved by at most 0.2 x (l, w) in the box's frame: within 0.2 x hypot(l, w)
+            shift = np.hypot(extra[:, 0] - src[:, 0], extra[:, 2] - src[:, 2])
+            assert np.all(shift <= 0.2 * np.hypot(src[:, 4], src[:, 5]) + 1e-9) and np.all(shift > 0)
+            np.testing.assert_array_equal(extra[:, 1], src[:, 1])
+            assert np.all(np.abs(extra[:, 3:6] / src[:, 3:6] - 1) <= 0.1 + 1e-12)
+        else:
+            np.testing.assert_array_equal(boxes[-len(gt):], gt)  # add_gt_proposals: the truths last
+    assert counts[3] == counts[0] + 3 * len(CARS)
+    # the RPN's losses come before any copy is drawn: identical
+    assert losses[3]["rpn_cls"] == losses[0]["rpn_cls"] and losses[3]["objectness"] == losses[0]["objectness"]
+
+
 def test_slid_copies_train_the_box_regression_whatever_their_iou(scene):
     # no proposal can be a positive (IoU >= 1 without the ground truths among them): without the slid copies the regression has
     # nothing to learn from, with them it learns to bring every copy back to its car

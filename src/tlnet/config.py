@@ -104,6 +104,14 @@ class ModelConfig:
     # tenths of a metre off, and learns no depth correction (docs/results.md, depth probe).
     refine_jitter_copies: int = 4
     refine_depth_jitter: float = 2.0
+    # beyond the paper, training: each ground truth also joins the proposals this many times
+    # moved a little (centre by up to refine_gt_shift of its length and width, size by up to
+    # 10 %, heading by up to 15 degrees) and is then matched like any proposal. The RPN leaves
+    # a small object few proposals of IoU >= refine_pos_iou, so its class's positives are
+    # almost only its exact box, unlike the offset boxes the head scores at inference
+    # (docs/results.md, issue 18). 0: none (the paper)
+    refine_gt_copies: int = 0
+    refine_gt_shift: float = 0.15
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
     # beyond the paper: box voting. Each box the final NMS keeps becomes the score-weighted
@@ -487,6 +495,8 @@ MODEL_RULES = {
     "add_gt_proposals": _FLAG,
     "refine_jitter_copies": _integer(0, " (0: none)"),
     "refine_depth_jitter": _non_negative(),
+    "refine_gt_copies": _integer(0, " (0: none)"),
+    "refine_gt_shift": _between(0, 1),
     "orientation": _one_of("local", "global"),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),

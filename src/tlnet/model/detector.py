@@ -36,7 +36,7 @@ from torch import nn
 from torchvision.ops import roi_align
 
 from ..config import ModelConfig, class_anchor_cap, class_sizes, class_stride
-from ..geometry import project_box3d_to_2d_torch, slide_along_ray
+from ..geometry import project_box3d_to_2d_torch, slide_along_ray, wrap_angle
 from . import precision as amp
 from .alignment import align_depth
 from .anchors import (anchor_grid, centre_cells, decode_refine, encode_refine, encode_rpn, frame_anchors,
@@ -369,6 +369,8 @@ class TLNet(nn.Module):
             props, _, _ = proposals(anchors, logits, deltas, cfg, anchor_labels)
             if cfg.add_gt_proposals and len(gt):
                 props = np.concatenate([props, gt], axis=0)
+            if cfg.refine_gt_copies and len(gt):
+                props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
             # any proposal may match any class: the refinement tells which it is
             pos, neg, best = match(props, gt, cfg.refine_pos_iou, cfg.refine_neg_iou)
             pos_idx, neg_idx = sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
@@ -434,6 +436,26 @@ class TLNet(nn.Module):
         dz = rng.uniform(-cfg.refine_depth_jitter, cfg.refine_depth_jitter, len(src))
         dz = np.maximum(dz, cfg.anchor_min_depth - gt[src, 2])  # never behind the nearest anchor depth
         return slide_along_ray(gt[src], inp.P2, dz), src
+
+    def gt_copies(self, gt: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Training proposals near the (G, 7) ground truths: ``refine_gt_copies`` per box, the
+        bottom centre moved in the box's own frame by up to ``refine_gt_shift`` x its length
+        (along its heading) and x its width (across), each size scaled by up to +-10 % and the
+        heading turned by up to +-15 degrees, all uniform; the bottom stays at its height.
+
+        Returns (G * copies, 7) boxes, those of ground truth i at rows i * copies ...; they are
+        matched like any proposal, so only the ones close enough become positives."""
+        cfg = self.cfg
+        src = gt[np.repeat(np.arange(len(gt)), cfg.refine_gt_copies)].copy()
+        n, s = len(src), cfg.refine_gt_shift
+        along, across = rng.uniform(-s, s, n) * src[:, 5], rng.uniform(-s, s, n) * src[:, 4]
+        # KITTI's heading ry turns the box's length axis from camera x towards -z
+        c, si = np.cos(src[:, 6]), np.sin(src[:, 6])
+        src[:, 0] += along * c + across * si
+        src[:, 2] += -along * si + across * c
+        src[:, 3:6] *= rng.uniform(0.9, 1.1, (n, 3))
+        src[:, 6] = wrap_angle(src[:, 6] + rng.uniform(-np.pi / 12, np.pi / 12, n))
+        return src
 
     # ------------------------------------------------------------------ inference
 
