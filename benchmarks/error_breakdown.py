@@ -10,8 +10,10 @@ cyclists, whose boxes are a quarter as long); detections of other classes are le
 For matched detections the yaw, the size, the depth, the lateral
 position, the height, some of them together or all of the box is replaced by the ground
 truth's, and the AP is recomputed (moderate, R11). The gain of each row tells which error
-costs most. Also prints median errors of the matched detections per depth range, and how
-many headings are more than 30 degrees off.
+costs most. The row "true box" is the ceiling that the scores and the recall leave. Also
+prints median errors of the matched detections per depth range, how many headings are more
+than 30 degrees off, and what the best-scored detections lie on (an object of the class, one
+already taken by a better detection, another labelled object within 2 m, or nothing).
 """
 
 from __future__ import annotations
@@ -71,6 +73,40 @@ def breakdown(gts: list, dets: list, metric: str = "3d", iou: str = "0.5", cls: 
             for name, fields in VARIANTS.items()}
 
 
+def top_detections(gts: list, dets: list, cls: str, radius: float, tops=(50, 100, 200)) -> dict:
+    """What the best-scored ``cls`` detections of all frames lie on: {N: {kind: count}} for the
+    top N of ``tops`` and for all of them (key ``len``). Kinds, in the order they are tried:
+    "object" (a ``cls`` ground truth within ``radius`` m in BEV, not taken by a better
+    detection), "duplicate" (taken), "near <Type>" (another labelled object, DontCare aside,
+    within 2 m), "nothing"."""
+    kinds = []  # (score, kind)
+    for gt, det in zip(gts, dets):
+        det, same = det.of_type(cls), gt.of_type(cls)
+        other = gt.select(np.array([t not in (cls, "DontCare") for t in gt.types], dtype=bool))
+        taken = set()
+        for i in (np.argsort(-det.score, kind="stable") if len(det) else []):
+            one, kind = det.select([i]), "nothing"
+            if len(same):
+                d = _bev_distance(one, same)[0]
+                j = int(d.argmin())
+                if d[j] < radius:
+                    kind = "duplicate" if j in taken else "object"
+                    taken.add(j)
+            if kind == "nothing" and len(other):
+                d = _bev_distance(one, other)[0]
+                if d.min() < 2.0:
+                    kind = f"near {other.types[int(d.argmin())]}"
+            kinds.append((det.score[i], kind))
+    kinds.sort(key=lambda r: -r[0])
+    out = {}
+    for n in [t for t in tops if t < len(kinds)] + [len(kinds)]:
+        counts = {}
+        for _, k in kinds[:n]:
+            counts[k] = counts.get(k, 0) + 1
+        out[n] = counts
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
@@ -118,6 +154,10 @@ def main() -> None:
         share = [np.mean(r[m, 3] > 30) if m.any() else float("nan") for m in (near, ~near)]
         print(f"  all: n {len(r)}  median yaw {np.median(r[:, 3]):.1f} deg; yaw-axis error > 30 deg: "
               f"{share[0]:.2f} within 30 m, {share[1]:.2f} beyond (random headings: 0.67)")
+    n_gt = sum(len(gt.of_type(args.cls)) for gt in gts)
+    print(f"best-scored {args.cls} detections ({n_gt} {args.cls} ground truths of any difficulty): what they lie on")
+    for n, counts in top_detections(gts, dets, args.cls, radius).items():
+        print(f"  top {n:5d}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])))
 
 
 if __name__ == "__main__":

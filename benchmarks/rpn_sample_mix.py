@@ -1,7 +1,7 @@
-"""What the RPN trains on: each class's share of a trained model's RPN mini-batch.
+"""What the RPN (or the refinement) trains on: each class's share of a trained model's mini-batch.
 
     python benchmarks/rpn_sample_mix.py --checkpoint RUN/final.pt --data ROOT [--split train]
-        [--frames 40] [--threads N] [--set model.rpn_sample_per_class=false ...]
+        [--frames 40] [--threads N] [--set model.rpn_sample_per_class=false ...] [--stage refine]
 
 For the first N frames of the split, the anchors the model's objectness keeps, matched to
 the ground truth as in training (``TLNet.match_rpn``), and one
@@ -10,6 +10,12 @@ frame). Prints per class and per frame: the ground truths, the anchors kept, the
 positives and negatives, and the positives and negatives of the mini-batch. ``--set``
 takes any model setting (not only inference ones): the draw of another sampling rule on
 the same anchors.
+
+``--stage refine``: the refinement's training boxes instead, as stage 3 makes them
+(``TLNet.match_refine``): the RPN's proposals on every kept anchor, the ground truths and
+their ``refine_gt_copies``, matched to any class's ground truth. Per class (the class of the
+matched ground truth): positives among the proposals, positives among the truths and their
+copies, and the positives of the mini-batch; negatives have no class and are counted once.
 """
 
 from __future__ import annotations
@@ -24,8 +30,27 @@ from tlnet.config import apply_override, validate
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
 from tlnet.model.detector import make_input
+from tlnet.model.matching import sample
+from tlnet.model.postprocess import proposals
 
 COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
+REFINE_COLUMNS = ("objects", "positive proposals", "positive truths and copies", "batch positives",
+                  "batch negatives (all classes)")
+
+
+def refine_counts(model, inp, anchors, labels, feat, rng) -> np.ndarray:
+    """(classes, 5) counts of REFINE_COLUMNS for one frame, the refinement's training draw."""
+    m = model.cfg
+    rois = model.project_rois(anchors, inp)
+    logits, deltas = model.run_head(model.rpn, model.roi_features(model.rpn_map(feat), None, inp, "rpn", rois))
+    props = proposals(anchors, logits, deltas, m, labels)[0]
+    boxes, pos, neg, best = model.match_refine(props, inp.gt_boxes, rng)
+    p, q = sample(pos, neg, m.refine_batch, m.refine_pos_fraction, rng)
+    cls = inp.gt_labels[best] if len(inp.gt_boxes) else np.full(len(boxes), -1)
+    from_rpn = np.arange(len(boxes)) < len(props)
+    return np.array([[(inp.gt_labels == k).sum(), (pos & from_rpn & (cls == k)).sum(),
+                      (pos & ~from_rpn & (cls == k)).sum(), (cls[p] == k).sum(), len(q)]
+                     for k in range(len(m.classes))])
 
 
 def main() -> None:
@@ -36,6 +61,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="model.KEY=value")
+    ap.add_argument("--stage", default="rpn", choices=("rpn", "refine"))
     args = ap.parse_args()
     provenance.use_threads(args.threads)
     model, cfg = load_model(args.checkpoint, "cpu", [])
@@ -45,23 +71,33 @@ def main() -> None:
     model.cfg = m = cfg.model
     ds = KittiDataset(args.data, args.split, stereo=m.mode == "stereo")
     n = min(args.frames, len(ds))
-    tot = np.zeros((len(m.classes), len(COLUMNS)))
+    columns = COLUMNS if args.stage == "rpn" else REFINE_COLUMNS
+    tot = np.zeros((len(m.classes), len(columns)))
     for i in range(n):
         inp = make_input(ds[i], m)
         with torch.no_grad():
-            _, _, obj = model.features([inp])
-        prob = torch.softmax(obj[0].float(), 0)[1].cpu().numpy()
-        anchors, labels = model.select_anchors(prob, inp, with_classes=True)
+            _, feat, obj = model.features([inp])
+            prob = torch.softmax(obj[0].float(), 0)[1].cpu().numpy()
+            anchors, labels = model.select_anchors(prob, inp, with_classes=True)
+            if args.stage == "refine":
+                if len(anchors):
+                    tot += refine_counts(model, inp, anchors, labels, feat, np.random.default_rng(i))
+                continue
         pos, neg, _ = model.match_rpn(anchors, labels, inp.gt_boxes, inp.gt_labels)
         p, q = model.sample_rpn(pos, neg, labels, np.random.default_rng(i))
         for k in range(len(m.classes)):
             mine = labels == k
             tot[k] += [(inp.gt_labels == k).sum(), mine.sum(), (pos & mine).sum(), (neg & mine).sum(),
                        (labels[p] == k).sum(), (labels[q] == k).sum()]
-    print(f"{args.checkpoint}: {n} frames of {args.split}, rpn_batch {m.rpn_batch}, rpn_pos_fraction "
-          f"{m.rpn_pos_fraction}, rpn_sample_per_class {m.rpn_sample_per_class}; per frame:")
-    print("| class | " + " | ".join(COLUMNS) + " |")
-    print("|---" * (len(COLUMNS) + 1) + "|")
+    if args.stage == "rpn":
+        print(f"{args.checkpoint}: {n} frames of {args.split}, rpn_batch {m.rpn_batch}, rpn_pos_fraction "
+              f"{m.rpn_pos_fraction}, rpn_sample_per_class {m.rpn_sample_per_class}; per frame:")
+    else:
+        print(f"{args.checkpoint}: {n} frames of {args.split}, refinement: refine_batch {m.refine_batch}, "
+              f"refine_pos_iou {m.refine_pos_iou}, add_gt_proposals {m.add_gt_proposals}, refine_gt_copies "
+              f"{m.refine_gt_copies}; per frame:")
+    print("| class | " + " | ".join(columns) + " |")
+    print("|---" * (len(columns) + 1) + "|")
     for k, c in enumerate(m.classes):
         print(f"| {c} | " + " | ".join(f"{v / max(n, 1):.1f}" for v in tot[k]) + " |")
 

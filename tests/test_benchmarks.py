@@ -175,3 +175,49 @@ def test_error_breakdown_of_another_class_leaves_the_cars_alone():
     assert eb.default_radius("Pedestrian") == 1.0 and eb.default_radius("Car") == 2.0
     assert eb.breakdown(gts, far, "bev", "0.5", cls="Pedestrian")["true depth"] == 0.0
     assert eb.breakdown(gts, far, "bev", "0.5", cls="Pedestrian", radius=1.6)["true depth"] > 90
+
+def test_refinement_mix_counts_the_truths_and_their_copies(scene):
+    # two cars; every truth matches itself (IoU 1). Copies not moved (shift 0) differ in size
+    # by at most 10 % on each axis: axis-aligned BEV IoU >= 0.9^2 = 0.81 (smaller) or
+    # 1 / 1.1^2 = 0.83 (larger), above refine_pos_iou 0.6, so each is a positive: 1 + 3 a car
+    import torch
+
+    from tlnet.config import make_config
+    from tlnet.data.dataset import KittiDataset
+    from tlnet.model.detector import TLNet, make_input
+
+    mix = _load("rpn_sample_mix")
+    for copies, per_car in ((0, 1), (3, 4)):
+        cfg = make_config("tiny", [f"model.refine_gt_copies={copies}", "model.refine_gt_shift=0",
+                                   "model.refine_pos_iou=0.6", "model.refine_neg_iou=0.5"])
+        torch.manual_seed(0)
+        model = TLNet(cfg.model).eval()
+        inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
+        with torch.no_grad():
+            _, feat, obj = model.features([inp])
+            anchors, labels = model.select_anchors(torch.softmax(obj[0], 0)[1].numpy(), inp, with_classes=True)
+            counts = mix.refine_counts(model, inp, anchors, labels, feat, np.random.default_rng(0))
+        objects, from_rpn, truths, batch_pos, batch_neg = counts[0]
+        assert objects == 2 and truths == 2 * per_car
+        assert batch_pos == min(from_rpn + truths, cfg.model.refine_batch * cfg.model.refine_pos_fraction)
+        assert 0 < batch_neg <= cfg.model.refine_batch - batch_pos
+
+
+def test_top_detections_tells_what_each_detection_lies_on():
+    # one frame: a pedestrian at (3, 10) and a car at (-4, 12); pedestrian detections, best
+    # first: on the pedestrian, on it again, 1 m from the car, 20 m from everything. A car
+    # detection is not counted. The lower-scored one is the duplicate, whatever the order
+    from tlnet.data.kitti import Objects
+
+    eb = _load("error_breakdown")
+    n = dict(truncated=np.zeros(2), occluded=np.zeros(2, np.int64), alpha=np.zeros(2), box2d=np.zeros((2, 4)))
+    gt = Objects(types=["Pedestrian", "Car"], boxes=np.array([[3.0, 1.6, 10.0, 1.76, 0.66, 0.84, 0.0],
+                                                             [-4.0, 1.6, 12.0, 1.5, 1.6, 3.9, 0.0]]), **n)
+    boxes = np.array([[3.1, 1.6, 10.2, 1.7, 0.6, 0.8, 0.0], [-4.0, 1.6, 13.0, 1.7, 0.6, 0.8, 0.0],
+                      [3.0, 1.6, 10.5, 1.7, 0.6, 0.8, 0.0], [20.0, 1.6, 30.0, 1.7, 0.6, 0.8, 0.0],
+                      [-4.0, 1.6, 12.0, 1.5, 1.6, 3.9, 0.0]])
+    m = dict(truncated=np.zeros(5), occluded=np.zeros(5, np.int64), alpha=np.zeros(5), box2d=np.zeros((5, 4)))
+    det = Objects(types=["Pedestrian"] * 4 + ["Car"], boxes=boxes, score=np.array([0.9, 0.7, 0.8, 0.6, 0.95]), **m)
+    out = eb.top_detections([gt], [det], "Pedestrian", 1.0, tops=(2, 3, 10))
+    assert out == {2: {"object": 1, "duplicate": 1}, 3: {"object": 1, "duplicate": 1, "near Car": 1},
+                   4: {"object": 1, "duplicate": 1, "near Car": 1, "nothing": 1}}

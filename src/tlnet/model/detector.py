@@ -366,13 +366,8 @@ class TLNet(nn.Module):
                 logits, deltas = self.run_head(self.rpn, self.roi_features(rpn_map.detach(), None, inp, "rpn", rois))
             self.rpn.train(rpn_mode)
         with self._part("proposals + refinement targets"):
-            props, _, _ = proposals(anchors, logits, deltas, cfg, anchor_labels)
-            if cfg.add_gt_proposals and len(gt):
-                props = np.concatenate([props, gt], axis=0)
-            if cfg.refine_gt_copies and len(gt):
-                props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
-            # any proposal may match any class: the refinement tells which it is
-            pos, neg, best = match(props, gt, cfg.refine_pos_iou, cfg.refine_neg_iou)
+            props, pos, neg, best = self.match_refine(proposals(anchors, logits, deltas, cfg, anchor_labels)[0],
+                                                      gt, rng)
             pos_idx, neg_idx = sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # ground truths slid along the left ray (depth errors the left image alone barely
@@ -413,6 +408,19 @@ class TLNet(nn.Module):
         cfg = self.cfg
         return match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
                      box_labels=anchor_labels, gt_labels=gt_labels)
+
+    def match_refine(self, props: np.ndarray, gt: np.ndarray, rng: np.random.Generator) -> tuple:
+        """The refinement's training boxes and targets: the (K, 7) RPN proposals, then the (G, 7)
+        ground truths (``add_gt_proposals``), then their ``refine_gt_copies``, matched to the
+        ground truth of any class (the refinement tells which it is).
+
+        Returns (boxes (N, 7), pos (N,), neg (N,), best (N,)), as :func:`match`."""
+        cfg = self.cfg
+        if cfg.add_gt_proposals and len(gt):
+            props = np.concatenate([props, gt], axis=0)
+        if cfg.refine_gt_copies and len(gt):
+            props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
+        return (props, *match(props, gt, cfg.refine_pos_iou, cfg.refine_neg_iou))
 
     def sample_rpn(self, pos: np.ndarray, neg: np.ndarray, anchor_labels: np.ndarray, rng) -> tuple:
         """The RPN's training mini-batch among (A,) anchors: (positive indices, negative
