@@ -31,7 +31,6 @@ from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
 from tlnet.model.detector import make_input
 from tlnet.model.matching import sample
-from tlnet.model.postprocess import proposals
 
 COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
 REFINE_COLUMNS = ("objects", "positive proposals", "positive truths and copies", "batch positives",
@@ -41,9 +40,7 @@ REFINE_COLUMNS = ("objects", "positive proposals", "positive truths and copies",
 def refine_counts(model, inp, anchors, labels, feat, rng) -> np.ndarray:
     """(classes, 5) counts of REFINE_COLUMNS for one frame, the refinement's training draw."""
     m = model.cfg
-    rois = model.project_rois(anchors, inp)
-    logits, deltas = model.run_head(model.rpn, model.roi_features(model.rpn_map(feat), None, inp, "rpn", rois))
-    props = proposals(anchors, logits, deltas, m, labels)[0]
+    props = model.training_proposals(anchors, labels, model.project_rois(anchors, inp), model.rpn_map(feat), inp)
     boxes, pos, neg, best = model.match_refine(props, inp.gt_boxes, rng)
     p, q = sample(pos, neg, m.refine_batch, m.refine_pos_fraction, rng)
     cls = inp.gt_labels[best] if len(inp.gt_boxes) else np.full(len(boxes), -1)

@@ -223,14 +223,19 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
     assert len(calls) == 1
 
 
-def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monkeypatch):
+def _tiny_stereo_detections(scene):
+    """An untrained tiny stereo model (seed 0, no score threshold) in eval mode, the input of
+    the scene's first frame, and the model's detections on it without the alignment."""
     from tlnet.data.dataset import KittiDataset
 
-    frame = KittiDataset(scene, "train", stereo=True)[0]
     torch.manual_seed(0)
     model = TLNet(make_config("tiny", ["model.score_threshold=0.0"], mode="stereo").model).eval()
-    inp = make_input(frame, model.cfg)
-    plain = model.predict(inp)
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], model.cfg)
+    return model, inp, model.predict(inp)
+
+
+def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monkeypatch):
+    model, inp, plain = _tiny_stereo_detections(scene)
     n = len(plain["boxes"])
     assert n >= 3
     contrast = np.linspace(0.0, 0.5, n)  # the best box gets none: it ends last (times 1e-3)
@@ -278,7 +283,6 @@ def test_config_keys():
 
 
 def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
-    from tlnet.data.dataset import KittiDataset
     from tlnet.model.postprocess import class_nms
 
     # by hand: two cars on one spot (BEV IoU 1) and one 10 m away; per class
@@ -288,11 +292,7 @@ def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
     assert list(class_nms(boxes, scores, labels, 0.5)) == [1, 3, 2]  # box 0 under box 1; box 3 is another class
     assert list(class_nms(boxes, scores, labels, 1.0)) == [1, 3, 2, 0]
     # in the detector: every detection moved onto the first one's place
-    frame = KittiDataset(scene, "train", stereo=True)[0]
-    torch.manual_seed(0)
-    model = TLNet(make_config("tiny", ["model.score_threshold=0.0"], mode="stereo").model).eval()
-    inp = make_input(frame, model.cfg)
-    plain = model.predict(inp)
+    model, inp, plain = _tiny_stereo_detections(scene)
     assert len(plain["boxes"]) >= 2
     monkeypatch.setattr(TLNet, "align", lambda self, b, inp: type("R", (), {
         "boxes": np.repeat(b[:1], len(b), axis=0), "contrast": np.ones(len(b))})())
@@ -311,3 +311,43 @@ def test_the_flag_on_a_mono_checkpoint_says_it_does_nothing(scene, tmp_path, cap
     capsys.readouterr()
     model, cfg = load_model(tmp_path / "mono" / "final.pt", "cpu", ["model.stereo_align=true"])
     assert "no effect on a mono checkpoint" in capsys.readouterr().err and not model.stereo
+
+
+def test_voting_after_the_alignment_by_hand(scene, monkeypatch):
+    from tlnet.model.postprocess import class_vote
+
+    # by hand: two cars 0.4 m apart in depth (BEV IoU (3.9 - 0.4) / (3.9 + 0.4) = 0.814 at yaw
+    # pi/2, the length along z), scores 0.6 and 0.2, and a third of another class on the
+    # first's spot: z = (0.6 * 20 + 0.2 * 20.4) / 0.8 = 20.1; the other class does not vote
+    car = [0.0, 1.6, 20.0, 1.5, 1.6, 3.9, np.pi / 2]
+    boxes = np.array([car, [0.0, 1.6, 20.4, 1.7, 1.6, 3.9, np.pi / 2], car])
+    scores, labels = np.array([0.6, 0.2, 0.9]), np.array([0, 0, 1])
+    out = class_vote(boxes[[0, 2]], labels[[0, 2]], boxes, scores, labels, 0.8)
+    np.testing.assert_allclose(out[0], [0.0, 1.6, 20.1, 1.55, 1.6, 3.9, np.pi / 2])
+    np.testing.assert_allclose(out[1], boxes[2])
+    np.testing.assert_allclose(class_vote(boxes[[0]], labels[[0]], boxes, scores, labels, 0.85)[0], boxes[0])
+    # in the detector: every aligned box is moved to the first one's spot plus 0.1 m per rank
+    # in depth; the NMS keeps the first, the vote moves it to the contrast-weighted mean depth
+    model, inp, plain = _tiny_stereo_detections(scene)
+    n = len(plain["boxes"])
+    assert n >= 2
+
+    def met(self, b, inp):
+        moved = np.repeat(b[:1], len(b), axis=0)
+        moved[:, 2] += 0.1 * np.arange(len(b))
+        return type("R", (), {"boxes": moved, "contrast": np.ones(len(b))})()
+
+    monkeypatch.setattr(TLNet, "align", met)
+    model.cfg.stereo_align = True
+    model.cfg.align_nms_iou, model.cfg.align_vote_iou = 0.01, 0.0
+    alone = model.predict(inp)
+    assert len(alone["boxes"]) == 1 and alone["boxes"][0, 2] == pytest.approx(plain["boxes"][0, 2])
+    model.cfg.align_vote_iou = 0.01  # every box of the class overlaps the kept one
+    voted = model.predict(inp)
+    # the boxes of the top one's class all lie within 0.1 * (n - 1) m: all overlap it
+    same = plain["labels"] == plain["labels"][0]
+    w = np.sqrt(plain["scores"][same])  # the aligned scores, contrast 1
+    expect = plain["boxes"][0, 2] + (w * 0.1 * np.flatnonzero(same)).sum() / w.sum()
+    assert voted["boxes"][0, 2] == pytest.approx(expect)
+    assert voted["scores"][0] == alone["scores"][0] and voted["boxes"][0, 6] == alone["boxes"][0, 6]
+    np.testing.assert_allclose(voted["boxes"][0, [0, 1, 3, 4, 5]], alone["boxes"][0, [0, 1, 3, 4, 5]])

@@ -221,3 +221,28 @@ def test_top_detections_tells_what_each_detection_lies_on():
     out = eb.top_detections([gt], [det], "Pedestrian", 1.0, tops=(2, 3, 10))
     assert out == {2: {"object": 1, "duplicate": 1}, 3: {"object": 1, "duplicate": 1, "near Car": 1},
                    4: {"object": 1, "duplicate": 1, "near Car": 1, "nothing": 1}}
+
+
+def test_post_align_applies_the_detector_s_nms_and_vote_by_hand():
+    from tlnet.data.kitti import Objects
+    from tlnet.inference import to_objects
+
+    post_align = _load("post_align").post_align
+    P2 = make_calib()["P2"]
+    # two cars 0.4 m apart in depth (BEV IoU 0.814, yaw pi/2: the length along z), scores 0.2
+    # and 0.6, and a pedestrian on the better car's spot
+    boxes = np.array([[0.0, 1.6, 20.4, 1.7, 1.6, 3.9, np.pi / 2], [0.0, 1.6, 20.0, 1.5, 1.6, 3.9, np.pi / 2],
+                      [0.0, 1.7, 20.0, 1.7, 0.6, 0.8, 0.0]])
+    det = to_objects(boxes, np.array([0.2, 0.6, 0.9]), P2, (1242, 375), ["Car", "Car", "Pedestrian"])
+    det.box2d[:] = np.arange(12.0).reshape(3, 4)  # as written: kept as they are without a vote
+    every = post_align(det, P2, (1242, 375), 1.0, 0.0)
+    assert every.types == ["Pedestrian", "Car", "Car"] and np.array_equal(every.box2d, det.box2d[[2, 1, 0]])
+    nms = post_align(det, P2, (1242, 375), 0.5, 0.0)
+    assert nms.types == ["Pedestrian", "Car"] and np.array_equal(nms.boxes, boxes[[2, 1]])
+    voted = post_align(det, P2, (1242, 375), 0.5, 0.8)
+    # z = (0.6 * 20 + 0.2 * 20.4) / 0.8 = 20.1, h = 1.55; the pedestrian votes alone
+    np.testing.assert_allclose(voted.boxes[1], [0.0, 1.6, 20.1, 1.55, 1.6, 3.9, np.pi / 2])
+    np.testing.assert_allclose(voted.boxes[0], boxes[2])
+    np.testing.assert_allclose(voted.box2d, project_box3d_to_2d(voted.boxes, P2, (1242, 375))[0])
+    assert list(voted.score) == [0.9, 0.6]
+    assert len(post_align(Objects(score=np.zeros(0)), P2, (1242, 375), 0.5, 0.8)) == 0

@@ -127,6 +127,7 @@ BAD_VALUES = [
     ("model.final_topk=0", "model.final_topk must be an integer >= 1"),
     ("model.score_threshold=1.5", "model.score_threshold must be in [0, 1]"),
     ("model.final_vote_iou=1.5", "model.final_vote_iou must be in [0, 1], got 1.5"),
+    ("model.align_vote_iou=-0.1", "model.align_vote_iou must be in [0, 1], got -0.1"),
     ("model.refine_iterate=twice", "model.refine_iterate must be one of off, score, box, got 'twice'"),
     ("model.refine_jitter_copies=-1", "model.refine_jitter_copies must be an integer >= 0"),
     ("model.refine_depth_jitter=-0.5", "model.refine_depth_jitter must be a number >= 0"),
@@ -280,11 +281,13 @@ def test_inference_overrides_are_validated():
     cfg = make_config("tiny")
     apply_inference_overrides(cfg, ["model.score_threshold=1", "train.precision=bf16"])
     assert cfg.model.score_threshold == 1.0 and cfg.train.precision == "bf16"
-    # the second refinement pass and box voting are inference settings, off by default
+    # the second refinement pass and box voting are inference settings (off by default, but the
+    # voting after the stereo alignment)
     cfg = make_config("tiny")
-    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou) == ("off", 0.0)
-    apply_inference_overrides(cfg, ["model.refine_iterate=score", "model.final_vote_iou=0.5"])
-    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou) == ("score", 0.5)
+    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou, cfg.model.align_vote_iou) == ("off", 0.0, 0.5)
+    apply_inference_overrides(cfg, ["model.refine_iterate=score", "model.final_vote_iou=0.5",
+                                    "model.align_vote_iou=0.3"])
+    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou, cfg.model.align_vote_iou) == ("score", 0.5, 0.3)
     cfg.train.lr = -1.0  # even without overrides the config is checked
     with pytest.raises(TLNetError, match="train.lr"):
         apply_inference_overrides(cfg, [])

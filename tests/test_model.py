@@ -533,3 +533,28 @@ def test_the_second_pass_of_a_three_class_model_uses_each_box_s_own_class(scene)
             assert len(i) >= 1 and want_score[i[0]] == pytest.approx(s, rel=1e-5, abs=1e-7)
     # another class's probability would not do: the three columns differ
     assert np.abs(probs[:, 1] - probs[:, 2]).max() > 1e-4
+
+
+def test_training_proposals_run_the_rpn_as_at_inference(scene):
+    # stage 3's proposals: the RPN on every anchor in eval mode (no dropout noise), without a
+    # gradient, and the RPN left in the mode it was in
+    from tlnet.model.postprocess import proposals
+
+    ds = KittiDataset(scene, "train", stereo=True)
+    cfg = make_config("tiny", ["model.dropout=0.5"], mode="stereo")
+    torch.manual_seed(0)
+    model = TLNet(cfg.model)
+    model.train()
+    inp = make_input(ds[0], cfg.model)
+    rpn_map = model.rpn_map(model.features([inp])[1])
+    pool, _, _, pool_labels = model.anchor_pool(inp)
+    anchors, labels = pool[::40].copy(), pool_labels[::40].copy()
+    rois = model.project_rois(anchors, inp)
+    a = model.training_proposals(anchors, labels, rois, rpn_map, inp)
+    b = model.training_proposals(anchors, labels, rois, rpn_map, inp)
+    assert model.rpn.training and len(a) > 0
+    np.testing.assert_array_equal(a, b)  # dropout on would draw other proposals each time
+    model.rpn.eval()
+    with torch.no_grad():
+        logits, deltas = model.run_head(model.rpn, model.roi_features(rpn_map, None, inp, "rpn", rois))
+    np.testing.assert_array_equal(a, proposals(anchors, logits, deltas, cfg.model, labels)[0])

@@ -156,6 +156,12 @@ class ModelConfig:
     # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
     # one car found at different depths can meet where the car is
     align_nms_iou: float = 0.5
+    # then box voting among the aligned boxes (per class, at this BEV IoU; 0: none): each box
+    # the NMS keeps becomes the score-weighted mean of the aligned boxes of its class that
+    # overlap it, as final_vote_iou does before the alignment. The NMS keeps the better-scored
+    # box of two that met, which is often the worse placed: +0.2 to +3.0 AP_3D@0.5 (R40) on
+    # four models (docs/results.md, "Box voting after the stereo alignment")
+    align_vote_iou: float = 0.5
     # a box whose points see another detection more than a metre nearer first is searched again
     # without those points (a car behind another is otherwise pulled onto it). Off: with the
     # many false detections of the models trained here it cost 4 AP_3D@0.5 on the demo
@@ -517,6 +523,7 @@ MODEL_RULES = {
     "align_yaw_gain": _between(0, 1),
     "align_rescore": _FLAG,
     "align_nms_iou": _IOU,
+    "align_vote_iou": _IOU,
     "align_occlusion": _FLAG,
 }
 
@@ -592,7 +599,7 @@ INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", 
                   "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
                   "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
-                  "align_rescore", "align_nms_iou", "align_occlusion")
+                  "align_rescore", "align_nms_iou", "align_vote_iou", "align_occlusion")
 # Run settings that inference honours too: the numeric precision and the memory layout.
 INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 

@@ -118,7 +118,8 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
              "KITTI protocol, AP|R11 (the paper's metric). AP_LOC is the paper's centre-distance metric "
              "(not an official KITTI number). `stereo_align` is the stereo model's detections moved in "
              "depth by the stereo depth alignment (`model.stereo_align`, beyond the paper: each box slid "
-             "along its left ray to where the right image matches the left one; same weights).", "",
+             "along its left ray to where the right image matches the left one, then rescored, suppressed "
+             "once more and voted among the aligned boxes; same weights).", "",
              paper_tables(results), "",
              "AP|R40 of the same runs:", "", paper_tables(results, "R40"), "",
              "## Recall-precision curves", ""]

@@ -48,7 +48,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample, sample_per_class
-from .postprocess import class_nms, class_rows, nms_topk, proposals, refined_boxes, select
+from .postprocess import class_nms, class_rows, class_vote, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -358,16 +358,9 @@ class TLNet(nn.Module):
         if stage < 3:
             return losses
         # ---- refinement: proposals from every anchor (no gradient flows into them)
-        # as at inference: no dropout noise in the proposals (and no cost of it on every anchor)
-        with self._part("RPN on all anchors (no grad)"):
-            rpn_mode = self.rpn.training
-            self.rpn.eval()
-            with torch.no_grad():
-                logits, deltas = self.run_head(self.rpn, self.roi_features(rpn_map.detach(), None, inp, "rpn", rois))
-            self.rpn.train(rpn_mode)
-        with self._part("proposals + refinement targets"):
-            props, pos, neg, best = self.match_refine(proposals(anchors, logits, deltas, cfg, anchor_labels)[0],
-                                                      gt, rng)
+        props = self.training_proposals(anchors, anchor_labels, rois, rpn_map, inp)
+        with self._part("refinement targets"):
+            props, pos, neg, best = self.match_refine(props, gt, rng)
             pos_idx, neg_idx = sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # ground truths slid along the left ray (depth errors the left image alone barely
@@ -400,6 +393,26 @@ class TLNet(nn.Module):
             else:
                 losses.update(refine_box=zero, refine_ori=zero)
         return losses
+
+    def training_proposals(self, anchors: np.ndarray, anchor_labels: np.ndarray, rois: torch.Tensor,
+                           rpn_map: torch.Tensor, inp: FrameInput) -> np.ndarray:
+        """The (K, 7) proposals stage 3 trains the refinement on: the RPN run on all (A, 7) kept
+        anchors of classes (A,), whose RoIs (V, A, 5) :meth:`project_rois` gave, on the frame's
+        (V, C, H, W) ``rpn_map``; then decoding, NMS and top K (:func:`proposals`).
+
+        The RPN runs as at inference: no gradient flows into the proposals, and in eval mode
+        there is no dropout noise in them (nor its cost on every anchor)."""
+        with self._part("RPN on all anchors (no grad)"):
+            rpn_mode = self.rpn.training
+            self.rpn.eval()
+            try:
+                with torch.no_grad():
+                    logits, deltas = self.run_head(self.rpn,
+                                                   self.roi_features(rpn_map.detach(), None, inp, "rpn", rois))
+            finally:
+                self.rpn.train(rpn_mode)
+        with self._part("proposals"):
+            return proposals(anchors, logits, deltas, self.cfg, anchor_labels)[0]
 
     def match_rpn(self, anchors: np.ndarray, anchor_labels: np.ndarray, gt: np.ndarray, gt_labels: np.ndarray) -> tuple:
         """The RPN's targets of (A, 7) anchors of classes (A,) against (G, 7) ground truths of
@@ -535,6 +548,10 @@ class TLNet(nn.Module):
                     scores = np.sqrt(scores * np.maximum(aligned.contrast, 1e-3))
                 order = class_nms(boxes, scores, labels, cfg.align_nms_iou) if cfg.align_nms_iou < 1 else \
                     np.argsort(-scores, kind="stable")
-                boxes, scores, labels = boxes[order], scores[order], labels[order]
+                kept = boxes[order]
+                if cfg.align_vote_iou > 0:
+                    # the suppressed aligned boxes vote too: they met the kept one where the car is
+                    kept = class_vote(kept, labels[order], boxes, scores, labels, cfg.align_vote_iou)
+                boxes, scores, labels = kept, scores[order], labels[order]
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
                 "proposals": props, "refined_boxes": refined[0], "refined_labels": refined[2]}

@@ -138,6 +138,18 @@ def vote(kept: np.ndarray, boxes: np.ndarray, scores: np.ndarray, iou: float, mi
     return out
 
 
+def class_vote(kept: np.ndarray, kept_labels: np.ndarray, boxes: np.ndarray, scores: np.ndarray,
+               labels: np.ndarray, iou: float) -> np.ndarray:
+    """:func:`vote` per class: each of the (M, 7) ``kept`` boxes of classes (M,) becomes the
+    score-weighted mean of the (N, 7) ``boxes`` (scores (N,), classes (N,)) of its own class
+    that overlap it by ``iou``, every one of them voting whatever its score. Returns (M, 7)."""
+    out = np.array(kept, dtype=np.float64, copy=True)
+    for k in np.unique(kept_labels):
+        rows, same = kept_labels == k, labels == k
+        out[rows] = vote(out[rows], boxes[same], np.asarray(scores[same], np.float64), iou, -np.inf)
+    return out
+
+
 def class_nms(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou: float) -> np.ndarray:
     """Indices of (N, 7) boxes kept by greedy BEV NMS (axis-aligned extents, as the final NMS
     of :func:`detections`) at ``iou``, per class, best score first."""
