@@ -19,12 +19,14 @@ from a full run's by a rounding; confirm the chosen pair with ``tlnet infer --se
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 from PIL import Image
 
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import Objects, read_labels
+from tlnet.errors import TLNetError
 from tlnet.evaluation import evaluate
 from tlnet.inference import to_objects
 from tlnet.model.postprocess import class_nms, class_vote
@@ -65,11 +67,14 @@ def main() -> None:
     ap.add_argument("--vote", default="0,0.3,0.5", help="align_vote_iou values (0: none)")
     ap.add_argument("--classes", default="Car")
     args = ap.parse_args()
-    ds = KittiDataset(args.data, args.split)
     classes = tuple(args.classes.split(","))
-    gts = [ds.labels(fid) for fid in ds.ids]
-    dets = [read_labels(f"{args.results}/{fid}.txt", require_score=True) for fid in ds.ids]
-    calibs = [ds.calib(fid).P["P2"] for fid in ds.ids]
+    try:
+        ds = KittiDataset(args.data, args.split)
+        gts = [ds.labels(fid) for fid in ds.ids]
+        dets = [read_labels(f"{args.results}/{fid}.txt", require_score=True) for fid in ds.ids]
+        calibs = [ds.calib(fid).P["P2"] for fid in ds.ids]
+    except TLNetError as exc:  # a missing or malformed file: one line that names it
+        sys.exit(f"post_align.py: {exc}")
     sizes = [Image.open(ds.path("image_2", fid, ".png")).size for fid in ds.ids]
     res = scan(gts, dets, calibs, sizes, [float(x) for x in args.nms.split(",")],
                [float(x) for x in args.vote.split(",")], classes)

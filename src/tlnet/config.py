@@ -160,7 +160,7 @@ class ModelConfig:
     # the NMS keeps becomes the score-weighted mean of the aligned boxes of its class that
     # overlap it, as final_vote_iou does before the alignment. The NMS keeps the better-scored
     # box of two that met, which is often the worse placed: +0.2 to +3.0 AP_3D@0.5 (R40) on
-    # four models (docs/results.md, "Box voting after the stereo alignment")
+    # five models (docs/results.md, "Box voting after the stereo alignment")
     align_vote_iou: float = 0.5
     # a box whose points see another detection more than a metre nearer first is searched again
     # without those points (a car behind another is otherwise pulled onto it). Off: with the
