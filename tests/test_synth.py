@@ -403,3 +403,44 @@ def test_default_roads_bend_and_planes_are_estimates_with_kitti_like_error(tmp_p
     for bad in ({"plane_error": -0.1}, {"plane_error": 0.9}, {"plane_tilt_error": 9.0}):
         with pytest.raises(TLNetError, match="plane"):
             generate_dataset(tmp_path / "bad", 1, width=64, height=32, progress=False, **bad)
+
+
+def test_object_counts_replace_the_kitti_like_means():
+    from tlnet.data.synth.generate import frame_rng
+    from tlnet.data.synth.scene import COUNT_MEAN, sample_scene
+
+    P2 = make_calib(1242, 375)["P2"]
+
+    def scenes(counts, n=60):
+        return [sample_scene(frame_rng(7, i), P2, 1242, 375, counts=counts) for i in range(n)]
+
+    def tally(ss, typ):
+        return sum(o.type == typ for s in ss for o in s.objects)
+
+    plain = scenes(None)
+    # the defaults given again draw exactly the same scenes (same order of Poisson draws)
+    same = scenes({"Pedestrian": COUNT_MEAN["Pedestrian"]})
+    assert all(np.array_equal(np.stack([o.box for o in a.objects] or [np.zeros(7)]),
+                              np.stack([o.box for o in b.objects] or [np.zeros(7)])) for a, b in zip(plain, same))
+    more = scenes({"Pedestrian": 3.0, "Car": 0.0})
+    # Poisson means 0.7 -> 3.0 over 60 frames (some land on no free ground, 3 % empty frames)
+    assert tally(more, "Pedestrian") > 2.5 * tally(plain, "Pedestrian") and tally(plain, "Pedestrian") > 10
+    assert tally(more, "Car") == 0 and tally(plain, "Car") > 100
+    assert tally(more, "Cyclist") > 0  # the types not named keep their means
+
+
+def test_object_counts_are_checked_and_recorded(tmp_path, capsys):
+    for bad, msg in (({"Truck": 1}, "unknown object type 'Truck'"), ({"Pedestrian": -1}, r"in \[0, 20\]"),
+                     ({"Cyclist": "many"}, "must be a number"), ({"Cyclist": float("nan")}, r"in \[0, 20\]")):
+        with pytest.raises(TLNetError, match=msg):
+            generate_dataset(tmp_path / "bad", 1, width=64, height=32, progress=False, counts=bad)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written
+    stats = generate_dataset(tmp_path / "peds", 1, width=64, height=32, workers=1, progress=False,
+                             contact_sheet=False, counts={"Pedestrian": 2.1})
+    assert stats["count_mean"]["Pedestrian"] == 2.1 and stats["count_mean"]["Car"] == 5.0
+    # the command line: TYPE=MEAN, repeatable; a malformed one is one line naming it
+    assert cli_main(["synth", "--out", str(tmp_path / "cli"), "--frames", "1", "--width", "64", "--height", "32",
+                     "--workers", "1", "--no-progress", "--count", "Pedestrian=2.1", "--count", "Cyclist=0.9"]) == 0
+    assert "mean objects per frame Pedestrian 2.1, Cyclist 0.9" in capsys.readouterr().out
+    assert cli_main(["synth", "--out", str(tmp_path / "cli2"), "--frames", "1", "--count", "Pedestrian"]) != 0
+    assert "--count takes TYPE=MEAN" in capsys.readouterr().err

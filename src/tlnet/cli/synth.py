@@ -30,6 +30,10 @@ def register(sub) -> None:
                    help="stereo baseline in metres (default KITTI's 0.5327): moves the right camera only, so left "
                         "images and labels stay the same; 1.6 gives the disparities of a 1248-px-wide image at a "
                         "416-px input")
+    p.add_argument("--count", action="append", default=[], metavar="TYPE=MEAN",
+                   help="mean objects of TYPE per frame (Poisson), replacing its KITTI-like default (Car 5, Van 0.4, "
+                        "Pedestrian 0.7, Cyclist 0.3, Misc 0.4); repeatable, e.g. --count Pedestrian=2.1 "
+                        "--count Cyclist=0.9 for more small-class examples")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a non-empty --out (removes only files this command writes)")
@@ -37,18 +41,32 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def parse_counts(items) -> dict:
+    """``--count TYPE=MEAN`` values -> {type: mean string} (the generator checks them)."""
+    from ..errors import TLNetError
+
+    out = {}
+    for item in items:
+        typ, sep, mean = item.partition("=")
+        if not sep or not typ.strip():
+            raise TLNetError(f"--count takes TYPE=MEAN (e.g. Pedestrian=2.1), got {item!r}")
+        out[typ.strip()] = mean.strip()
+    return out
+
+
 def run(args) -> int:
     from ..data.synth import format_stats, generate_dataset
     from ..data.synth.camera import KITTI_BASELINE
     from ..data.synth.scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE
 
+    counts = parse_counts(args.count)
     stats = generate_dataset(args.out, args.frames, seed=args.seed, val_fraction=args.val_fraction,
                              width=args.width, height=args.height, workers=args.workers, force=args.force,
                              progress=not args.no_progress,
                              road_grade=KITTI_ROAD_GRADE if args.road_grade is None else args.road_grade,
                              baseline=KITTI_BASELINE if args.baseline is None else args.baseline,
                              plane_error=KITTI_PLANE_ERROR if args.plane_error is None else args.plane_error,
-                             plane_tilt_error=args.plane_tilt_error)
+                             plane_tilt_error=args.plane_tilt_error, counts=counts)
     print(format_stats(stats))
     print(f"wrote {args.out} (stats.json, contact_sheet.png)")
     return 0

@@ -35,7 +35,8 @@ from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, format_calib, format_plane, write_labels
 from .camera import KITTI_BASELINE, KITTI_HEIGHT, make_calib
 from .render import View, render_view
-from .scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, Scene, estimate_plane, sample_scene
+from .scene import (COUNT_MEAN, KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, Scene, estimate_plane,
+                    sample_scene)
 
 OCCLUSION_THRESHOLDS = (0.8, 0.4)  # visible fraction >= 0.8 -> 0, >= 0.4 -> 1, else 2
 DONTCARE_MAX_DEPTH = 65.0
@@ -147,16 +148,19 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
 
 def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375,
                  road_grade: float = KITTI_ROAD_GRADE, baseline: float = KITTI_BASELINE,
-                 plane_error: float = KITTI_PLANE_ERROR, plane_tilt_error: float = 0.0) -> SynthFrame:
+                 plane_error: float = KITTI_PLANE_ERROR, plane_tilt_error: float = 0.0,
+                 counts: dict | None = None) -> SynthFrame:
     """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes).
 
-    The scene depends on (seed, index, road_grade) only: ``baseline`` moves the right
-    camera, so the left image and the labels are the same for every baseline, and the
+    The scene depends on (seed, index, road_grade, counts) only (``counts``: mean objects
+    per frame of some types, replacing ``COUNT_MEAN``'s; see :func:`sample_scene`):
+    ``baseline`` moves the right camera, so the left image and the labels are the same
+    for every baseline, and the
     plane estimate (``plane_error`` metres, ``plane_tilt_error`` degrees) is drawn from
     a stream of its own, so it changes only ``planes/``.
     """
     calib = make_calib(width, height, baseline)
-    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade)
+    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade, counts=counts)
     if plane_error > 0 or plane_tilt_error > 0:
         rng = np.random.default_rng([int(seed), int(index), PLANE_ERROR_STREAM])
         scene.plane_estimate = estimate_plane(scene.plane, rng, plane_error, plane_tilt_error)
@@ -195,8 +199,8 @@ def _label_summary(labels: Objects) -> list:
 
 
 def _work(job):
-    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error = job
-    frame = render_frame(index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error)
+    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts = job
+    frame = render_frame(index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts)
     write_frame(root, f"{index:06d}", frame)
     return index, _label_summary(frame.labels)
 
@@ -257,11 +261,33 @@ def _prepare_out(out: Path, force: bool) -> None:
     (out / "ImageSets").mkdir(parents=True, exist_ok=True)
 
 
+MAX_COUNT_MEAN = 20.0  # objects of one type per frame; a street holds few more
+
+
+def check_counts(counts) -> dict | None:
+    """``counts`` ({type: mean objects per frame}) checked: known types, means in [0, 20]
+    (a :class:`TLNetError` naming the bad one); None or {} stays None (the defaults)."""
+    if not counts:
+        return None
+    out = {}
+    for typ, mean in dict(counts).items():
+        if typ not in COUNT_MEAN:
+            raise TLNetError(f"--count: unknown object type {typ!r} (one of {', '.join(COUNT_MEAN)})")
+        try:
+            value = float(mean)
+        except (TypeError, ValueError):
+            raise TLNetError(f"--count {typ}: the mean must be a number, got {mean!r}") from None
+        if not 0.0 <= value <= MAX_COUNT_MEAN:  # NaN fails too
+            raise TLNetError(f"--count {typ}: the mean must be in [0, {MAX_COUNT_MEAN:g}] objects per frame, got {mean}")
+        out[typ] = value
+    return out
+
+
 def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5, width: int = 1242,
                      height: int = 375, workers: int | None = None, force: bool = False,
                      progress: bool = True, contact_sheet: bool = True, road_grade: float = KITTI_ROAD_GRADE,
                      baseline: float = KITTI_BASELINE, plane_error: float = KITTI_PLANE_ERROR,
-                     plane_tilt_error: float = 0.0) -> dict:
+                     plane_tilt_error: float = 0.0, counts: dict | None = None) -> dict:
     """Write a synthetic stereo dataset in the KITTI object layout.
 
     Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
@@ -280,6 +306,9 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
             ``planes/`` holds the exact near road (see :func:`estimate_plane`).
         baseline: stereo baseline in metres (default KITTI's 0.5327); only P3 and
             the right images depend on it (see :func:`make_calib`).
+        counts: {type: mean objects per frame} for some of ``COUNT_MEAN``'s types (Car,
+            Van, Pedestrian, Cyclist, Misc), replacing their KITTI-like means; the
+            others keep theirs. More of a class than the street holds are not placed.
 
     Returns:
         The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
@@ -304,11 +333,12 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         raise TLNetError(f"--plane-error must be in [0, 0.5] metres, got {plane_error}")
     if not 0.0 <= float(plane_tilt_error) <= 5.0:
         raise TLNetError(f"--plane-tilt-error must be in [0, 5] degrees, got {plane_tilt_error}")
+    counts = check_counts(counts)
     out = Path(out)
     _prepare_out(out, force)
     frames = int(frames)
     jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline),
-             float(plane_error), float(plane_tilt_error)) for i in range(frames)]
+             float(plane_error), float(plane_tilt_error), counts) for i in range(frames)]
     per_frame: list = [None] * frames
     start = time.perf_counter()
     bar = None
@@ -346,6 +376,7 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     stats["baseline"] = round(float(baseline), 5)
     stats["plane_error"] = float(plane_error)
     stats["plane_tilt_error"] = float(plane_tilt_error)
+    stats["count_mean"] = {**COUNT_MEAN, **(counts or {})}
     atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
     if contact_sheet:
         # show busy frames: the first four with at least two labelled cars
@@ -427,6 +458,9 @@ def format_stats(stats: dict) -> str:
              + (f" / {stats['plane_tilt_error']} deg" if stats.get("plane_tilt_error") else "")
              + (f", baseline {stats['baseline']} m"
                 if abs(stats.get("baseline", KITTI_BASELINE) - KITTI_BASELINE) > 1e-4 else "")]
+    changed = {k: v for k, v in stats.get("count_mean", {}).items() if COUNT_MEAN.get(k) != v}
+    if changed:
+        lines[0] += ", mean objects per frame " + ", ".join(f"{k} {v:g}" for k, v in changed.items())
     if "seconds" in stats:
         lines[0] += f", {stats['seconds']:.1f} s ({stats['frames_per_second']:.2f} frames/s)"
     lines.append("objects: " + (", ".join(f"{k} {v}" for k, v in stats["objects"].items()) or "none"))

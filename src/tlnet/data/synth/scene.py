@@ -274,10 +274,11 @@ def estimate_plane(plane, rng, height_error: float, tilt_error_deg: float = 0.0)
 ROAD_BREAK_RANGE = (8.0, 35.0)
 
 
-def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0) -> Scene:
+def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0, counts: dict | None = None) -> Scene:
     """A random scene for the left camera ``P2`` and image size.
 
-    Objects: Poisson counts per class (``COUNT_MEAN``), sizes from ``SIZE_STATS``,
+    Objects: Poisson counts per class (``COUNT_MEAN``, any of whose means ``counts``
+    replaces: {type: mean objects per frame}), sizes from ``SIZE_STATS``,
     uniform yaw, depth uniform in ``DEPTH_RANGE``, lateral position from a column
     uniform in [-0.2 W, 1.2 W] at that depth (so some are truncated), between the
     building rows, with no footprint overlap (``BEV_MARGIN``); the bottom centre is
@@ -293,7 +294,8 @@ def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0) -> S
     x_lo, x_hi = _walls_x(bg)
     order = []
     if rng.uniform() >= EMPTY_FRAME_P:
-        for typ, mean in COUNT_MEAN.items():
+        means = COUNT_MEAN if counts is None else {**COUNT_MEAN, **counts}  # COUNT_MEAN's order: same draws
+        for typ, mean in means.items():
             order += [typ] * int(rng.poisson(mean))
     placed_types, placed = [], np.zeros((0, 7))
     for typ in order:
