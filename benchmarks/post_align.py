@@ -8,8 +8,8 @@ Usage:
 
 With ``align_nms_iou=1`` the detector writes every aligned box with its aligned score, before
 the second NMS. This script then applies, per frame and per class, what
-``model.align_nms_iou=N`` and ``model.align_vote_iou=V`` do in the detector (the same functions:
-``class_nms``, then ``class_vote`` by all the aligned boxes) for every pair (N, V), projects
+``model.align_nms_iou=N`` and ``model.align_vote_iou=V`` do in the detector (the same function,
+``tlnet.model.postprocess.after_alignment``) for every pair (N, V), projects
 the voted boxes into the left image again, and prints AP_3D and AP_BEV, moderate, R40 (R11).
 Without voting the rows are exactly those of a full inference run at that NMS. The result
 files hold two decimals, so a voted box's 2D box (which decides its difficulty) can differ
@@ -29,7 +29,7 @@ from tlnet.data.kitti import Objects, read_labels
 from tlnet.errors import TLNetError
 from tlnet.evaluation import evaluate
 from tlnet.inference import to_objects
-from tlnet.model.postprocess import class_nms, class_vote
+from tlnet.model.postprocess import after_alignment
 
 
 def post_align(det: Objects, P2: np.ndarray, image_size, nms_iou: float, vote_iou: float) -> Objects:
@@ -40,10 +40,9 @@ def post_align(det: Objects, P2: np.ndarray, image_size, nms_iou: float, vote_io
     names = sorted(set(det.types))
     labels = np.array([names.index(t) for t in det.types])
     scores = np.asarray(det.score, np.float64)
-    order = class_nms(det.boxes, scores, labels, nms_iou) if nms_iou < 1 else np.argsort(-scores, kind="stable")
+    order, kept = after_alignment(det.boxes, scores, labels, nms_iou, vote_iou)
     if vote_iou <= 0:
         return det.select(order)  # the boxes as written, 2D boxes included
-    kept = class_vote(det.boxes[order], labels[order], det.boxes, scores, labels, vote_iou)
     # a voted box's 2D box is its projection, as the detector writes it
     return to_objects(kept, scores[order], P2, image_size, [names[k] for k in labels[order]])
 

@@ -48,7 +48,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import match, sample, sample_per_class
-from .postprocess import class_nms, class_rows, class_vote, nms_topk, proposals, refined_boxes, select
+from .postprocess import after_alignment, class_rows, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -546,12 +546,7 @@ class TLNet(nn.Module):
                     # score's scale (the product of two fractions would fall below any drawing
                     # threshold); order kept among boxes without a usable curve (contrast 0)
                     scores = np.sqrt(scores * np.maximum(aligned.contrast, 1e-3))
-                order = class_nms(boxes, scores, labels, cfg.align_nms_iou) if cfg.align_nms_iou < 1 else \
-                    np.argsort(-scores, kind="stable")
-                kept = boxes[order]
-                if cfg.align_vote_iou > 0:
-                    # the suppressed aligned boxes vote too: they met the kept one where the car is
-                    kept = class_vote(kept, labels[order], boxes, scores, labels, cfg.align_vote_iou)
+                order, kept = after_alignment(boxes, scores, labels, cfg.align_nms_iou, cfg.align_vote_iou)
                 boxes, scores, labels = kept, scores[order], labels[order]
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
                 "proposals": props, "refined_boxes": refined[0], "refined_labels": refined[2]}

@@ -150,6 +150,20 @@ def class_vote(kept: np.ndarray, kept_labels: np.ndarray, boxes: np.ndarray, sco
     return out
 
 
+def after_alignment(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, nms_iou: float,
+                    vote_iou: float) -> tuple:
+    """What follows the stereo depth alignment of (N, 7) boxes (scores and classes (N,)): BEV NMS
+    once more, per class at ``nms_iou`` (1: none, every box by score), then, where ``vote_iou``
+    > 0, box voting by all the aligned boxes, the suppressed ones too (they met the kept one
+    where the object is; :func:`class_vote`). Returns ((M,) indices of the kept boxes, best
+    first, (M, 7) their boxes after the vote)."""
+    order = class_nms(boxes, scores, labels, nms_iou) if nms_iou < 1 else np.argsort(-scores, kind="stable")
+    kept = boxes[order]
+    if vote_iou > 0:
+        kept = class_vote(kept, labels[order], boxes, scores, labels, vote_iou)
+    return order, kept
+
+
 def class_nms(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, iou: float) -> np.ndarray:
     """Indices of (N, 7) boxes kept by greedy BEV NMS (axis-aligned extents, as the final NMS
     of :func:`detections`) at ``iou``, per class, best score first."""
