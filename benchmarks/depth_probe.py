@@ -42,7 +42,7 @@ from tlnet import provenance
 from tlnet.atomic import atomic_path
 from tlnet.data.dataset import KittiDataset
 from tlnet.geometry import slide_along_ray
-from tlnet.evaluation.kitti import objects_in_difficulty
+from tlnet.evaluation.kitti import probe_frames
 from tlnet.inference import load_model
 from tlnet.model.anchors import decode_refine
 from tlnet.model.coherence import coherence_scores
@@ -76,13 +76,7 @@ def main() -> None:
     dz_aligned = [[] for _ in shifts]
     count = 0
     with torch.no_grad():
-        for i in range(min(args.frames, len(ds))):
-            frame = ds[i]
-            cars = frame.labels.of_type("Car")
-            keep = objects_in_difficulty(cars, "moderate") & (cars.boxes[:, 2] < args.max_depth)
-            if not keep.any():
-                continue
-            gt = cars.boxes[keep]
+        for _, frame, gt in probe_frames(ds, args.frames, args.max_depth):
             inp = make_input(frame, cfg.model)
             images = inp.images.to(model.device)
             _, feat, _ = model.features(inp)

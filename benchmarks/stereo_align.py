@@ -27,7 +27,7 @@ import torch
 from tlnet.atomic import atomic_path
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
-from tlnet.evaluation.kitti import objects_in_difficulty
+from tlnet.evaluation.kitti import probe_frames
 from tlnet.geometry import slide_along_ray
 from tlnet.model.alignment import align_depth
 from tlnet.model.inputs import make_input
@@ -70,13 +70,7 @@ def main() -> None:
     moved = {s: [] for s in shifts}
     curves = []
     seconds, boxes_done = 0.0, 0
-    for i in range(min(args.frames, len(ds))):
-        frame = ds[i]
-        cars = frame.labels.of_type("Car")
-        keep = objects_in_difficulty(cars, "moderate") & (cars.boxes[:, 2] < args.max_depth)
-        if not keep.any():
-            continue
-        gt = cars.boxes[keep]
+    for i, frame, gt in probe_frames(ds, args.frames, args.max_depth):
         inp = make_input(frame, cfg)
         rng = np.random.default_rng(i)
         for s in shifts:

@@ -290,4 +290,8 @@ def test_two_processes_of_two_frames_end_where_one_process_of_four_does(scene, t
     tlnet_train(scene, tmp_path / "two_x2", *EXACT, "--set", "train.batch_size=2", procs=2)
     assert make_config("tiny").model.batchnorm
     diff = relative_differences(weights(tmp_path / "two_x2" / "final.pt"), weights(tmp_path / "one_x4" / "final.pt"))
-    assert max(diff.values()) < 1e-4, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
+    # Rounding, not arrangement: a batch of 8 images and two of 4 take other conv kernels' summation
+    # orders, and Adam turns the noise in near-zero bias gradients into whole steps. Measured on a
+    # Xeon with AVX-512: 4.5e-4 at most (a bias), 1.5e-5 over all weights; 1 process of 2 frames
+    # (another global batch) is 0.28 from one_x4, so 2e-3 still tells a wrong step apart 100 times over.
+    assert max(diff.values()) < 2e-3, sorted(diff.items(), key=lambda kv: -kv[1])[:3]

@@ -596,3 +596,28 @@ def test_objects_in_difficulty_reads_height_occlusion_and_truncation():
                 box2d=np.array([[0, 10, 50, 40], [0, 10, 50, 40], [0, 10, 50, 30]], float), boxes=np.zeros((3, 7)))
     assert objects_in_difficulty(o, "moderate").tolist() == [True, False, False]
     assert objects_in_difficulty(o, "hard").tolist() == [True, True, False]
+
+
+def test_probe_frames_keeps_near_moderate_objects_of_one_type():
+    from types import SimpleNamespace
+
+    from tlnet.data.kitti import Objects
+    from tlnet.evaluation.kitti import probe_frames
+
+    def frame(types, depths, occluded):
+        n = len(types)
+        boxes = np.zeros((n, 7))
+        boxes[:, 2] = depths
+        o = Objects(types=types, truncated=np.zeros(n), occluded=np.array(occluded), alpha=np.zeros(n),
+                    box2d=np.tile([0.0, 10, 50, 40], (n, 1)), boxes=boxes)
+        return SimpleNamespace(labels=o)
+
+    ds = [frame(["Car", "Car", "Pedestrian"], [10.0, 35.0, 5.0], [0, 0, 0]),  # second car too far
+          frame(["Car"], [12.0], [2]),                                        # occluded: not moderate
+          frame(["Pedestrian"], [8.0], [0]),                                  # no car
+          frame(["Car", "Car"], [20.0, 29.0], [0, 1])]
+    got = list(probe_frames(ds, frames=10, max_depth=30.0))
+    assert [i for i, _, _ in got] == [0, 3]
+    assert got[0][2][:, 2].tolist() == [10.0] and got[1][2][:, 2].tolist() == [20.0, 29.0]
+    assert [i for i, _, _ in probe_frames(ds, frames=3, max_depth=30.0)] == [0]  # only the first 3 frames
+    assert [i for i, _, _ in probe_frames(ds, 10, 30.0, type_="Pedestrian")] == [0, 2]

@@ -67,6 +67,18 @@ def objects_in_difficulty(objects, level) -> np.ndarray:
     return in_difficulty(objects.box2d[:, 3] - objects.box2d[:, 1], objects.occluded, objects.truncated, level)
 
 
+def probe_frames(dataset, frames: int, max_depth: float, type_: str = "Car", level="moderate"):
+    """The frames a probe benchmark looks at: for each of the first ``frames`` frames of
+    ``dataset`` that holds a ``type_`` object at ``level`` nearer than ``max_depth`` m (camera z),
+    yields ``(index, frame, boxes)`` with those objects' (N, 7) KITTI boxes."""
+    for i in range(min(frames, len(dataset))):
+        frame = dataset[i]
+        objs = frame.labels.of_type(type_)
+        keep = objects_in_difficulty(objs, level) & (objs.boxes[:, 2] < max_depth)
+        if keep.any():
+            yield i, frame, objs.boxes[keep]
+
+
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 # GT types that are ignored (neither TP nor FN nor FP when detected) for a class.
 NEIGHBOURS = {"car": ("van",), "pedestrian": ("person_sitting",), "cyclist": ()}
