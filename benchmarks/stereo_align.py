@@ -3,15 +3,16 @@
 Usage:
     python benchmarks/stereo_align.py --data ROOT [--split val] [--frames 100] [--max-depth 30]
         [--input 832x256] [--noise 0] [--random-yaw] [--yaws 8] [--shifts=-2,-1,-0.5,0,0.5,1,2]
-        [--plot align.png]
+        [--class Car] [--whole-box] [--plot align.png]
 
-No model: every labelled Car of the frames (moderate or easier, nearer than ``--max-depth``
+No model: every labelled object of ``--class`` (default Car) in the frames (moderate or easier, nearer than ``--max-depth``
 m) is moved along the left camera's ray by each shift, optionally disturbed as a detector's
 box would be (``--noise k``: lateral x error N(0, 0.3k m), yaw error N(0, 0.2k rad), sizes
 times exp(N(0, 0.1k)); ``--random-yaw``: a heading drawn uniformly, as an undertrained
 detector's), and :func:`tlnet.model.alignment.align_depth` moves it back using the
 stereo pair resized to ``--input`` (the network's input; ``model.align_*`` defaults, ``--yaws``
-headings, 0 to keep the given one). Prints the median and 80th percentile of the depth error
+headings, 0 to keep the given one; the class's surface of
+:data:`tlnet.model.alignment.SURFACE`, or with ``--whole-box`` the whole box). Prints the median and 80th percentile of the depth error
 after the alignment, the median heading-axis error before and after, the share of boxes it
 moved, and the time per box; ``--plot`` draws the cost curves of a few cars.
 """
@@ -29,7 +30,7 @@ from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.evaluation.kitti import probe_frames
 from tlnet.geometry import slide_along_ray
-from tlnet.model.alignment import align_depth
+from tlnet.model.alignment import align_depth, surface_fractions
 from tlnet.model.inputs import make_input
 
 
@@ -58,6 +59,8 @@ def main() -> None:
     ap.add_argument("--random-yaw", action="store_true")
     ap.add_argument("--yaws", type=int, default=None, help="headings searched (default: model.align_yaws)")
     ap.add_argument("--shifts", default="-2,-1,-0.5,0,0.5,1,2")
+    ap.add_argument("--class", dest="cls", default="Car", help="the KITTI type aligned (default Car)")
+    ap.add_argument("--whole-box", action="store_true", help="rays meet the whole box, not the class's surface")
     ap.add_argument("--plot", default=None)
     args = ap.parse_args()
     w, h = (int(v) for v in args.input.lower().split("x"))
@@ -70,7 +73,7 @@ def main() -> None:
     moved = {s: [] for s in shifts}
     curves = []
     seconds, boxes_done = 0.0, 0
-    for i, frame, gt in probe_frames(ds, args.frames, args.max_depth):
+    for i, frame, gt in probe_frames(ds, args.frames, args.max_depth, type_=args.cls):
         inp = make_input(frame, cfg)
         rng = np.random.default_rng(i)
         for s in shifts:
@@ -82,7 +85,8 @@ def main() -> None:
             t = time.perf_counter()
             res = align_depth(boxes, inp.images[0], inp.images[1], frame.P2, frame.P3, frame.image_size,
                               cfg.align_range, cfg.align_range_frac, cfg.align_steps, yaws=yaws,
-                              yaw_gain=cfg.align_yaw_gain)
+                              yaw_gain=cfg.align_yaw_gain,
+                              surface=None if args.whole_box else surface_fractions([args.cls] * len(boxes)))
             seconds += time.perf_counter() - t
             boxes_done += len(boxes)
             err[s].append(np.abs(res.boxes[:, 2] - gt[:, 2]))
@@ -93,7 +97,7 @@ def main() -> None:
                 curves += [(frame.frame_id, gt[j, 2], res.shifts[j] + boxes[j, 2], res.cost[j])
                            for j in range(min(len(gt), 6 - len(curves)))]
     n = len(np.concatenate(err[shifts[0]])) if err[shifts[0]] else 0
-    print(f"{n} cars (moderate, z < {args.max_depth:g} m) of {min(args.frames, len(ds))} {args.split} frames, "
+    print(f"{n} {args.cls} objects{' (whole box)' if args.whole_box else ''} (moderate, z < {args.max_depth:g} m) of {min(args.frames, len(ds))} {args.split} frames, "
           f"input {w}x{h}, noise {args.noise:g}{', random yaw' if args.random_yaw else ''}, {yaws} headings; "
           f"{1000 * seconds / max(boxes_done, 1):.1f} ms per box")
     if yaw_before:
@@ -113,7 +117,7 @@ def main() -> None:
 
         fig, ax = plt.subplots(figsize=(6, 3.4))
         for fid, z, depths, cost in curves:
-            line, = ax.plot(depths, cost, lw=1.2, label=f"{fid}, car at {z:.1f} m")
+            line, = ax.plot(depths, cost, lw=1.2, label=f"{fid}, {args.cls} at {z:.1f} m")
             ax.axvline(z, color=line.get_color(), lw=0.8, ls="--")
         ax.set_xlabel("candidate depth of the box (m); dashed: the true depth")
         ax.set_ylabel("photometric cost")

@@ -109,6 +109,51 @@ def test_a_box_slid_off_a_wall_comes_back(shift):
     assert 0 < k < res.cost.shape[1] - 1
 
 
+@pytest.mark.parametrize("shift", [-1.0, 0.0, 1.0])
+def test_a_shrunk_surface_puts_the_centre_behind_its_own_face(shift):
+    # the rays meet the box shrunk to half its width (along z at ry = 0): the face that lies on
+    # the wall is z - 0.5 * 1.6 / 2, so the centre is found 0.4 m behind the wall, not 0.8 m;
+    # the box keeps its own size
+    wall = 12.5
+    left, right = _wall_pair(wall)
+    truth = np.array([[0.3, 1.0, wall + 0.4, 1.5, 1.6, 4.0, 0.0]])
+    box = slide_along_ray(truth, P2, shift)
+    res = align_depth(box, left, right, P2, P3, (W, H), surface=[[0.5, 1.0]])
+    assert res.moved[0] and res.boxes[0, 2] == pytest.approx(wall + 0.4, abs=0.05)
+    assert np.array_equal(res.boxes[:, 3:], box[:, 3:])
+    whole = align_depth(box, left, right, P2, P3, (W, H))  # the whole box: its near face on the wall
+    assert whole.boxes[0, 2] == pytest.approx(wall + 0.8, abs=0.05)
+    same = align_depth(box, left, right, P2, P3, (W, H), surface=[[1.0, 1.0]])
+    assert np.array_equal(same.boxes, whole.boxes)
+
+
+def test_surface_fractions_by_type_and_the_detector_passes_each_class(monkeypatch):
+    from tlnet.model import detector
+    from tlnet.model.alignment import SURFACE, surface_fractions
+
+    got = surface_fractions(["Car", "Pedestrian", "Cyclist", "Van"])
+    assert got.tolist() == [[1.0, 1.0], list(SURFACE["Pedestrian"]), list(SURFACE["Cyclist"]), [1.0, 1.0]]
+    assert surface_fractions([]).shape == (0, 2)
+    seen = {}
+
+    def spy(boxes, *args, surface=None, **kw):
+        seen["surface"] = surface
+        return "result"
+
+    model = TLNet(make_config("tiny", ["model.classes=Car,Pedestrian,Cyclist", "model.anchor_size=1.5,1.6,3.9,"
+                                       "1.8,0.7,0.8,1.7,0.6,1.8"], mode="stereo").model)
+    inp = type("Inp", (), {"images": torch.zeros(2, 3, 8, 8), "P2": P2, "P3": P3, "image_size": (W, H)})()
+    monkeypatch.setattr(detector, "align_depth", spy)
+    boxes = np.zeros((3, 7))
+    assert model.align(boxes, inp, np.array([2, 0, 1])) == "result"
+    assert seen["surface"].tolist() == [list(SURFACE["Cyclist"]), [1.0, 1.0], list(SURFACE["Pedestrian"])]
+    model.align(boxes, inp)  # no labels: the first class's (Car)
+    assert seen["surface"].tolist() == [[1.0, 1.0]] * 3
+    model.cfg.align_surface = False
+    model.align(boxes, inp, np.array([1, 1, 1]))
+    assert seen["surface"] is None
+
+
 def test_no_texture_no_move():
     left = torch.full((3, H, W), 10.0)
     box = np.array([[0.3, 1.0, 13.3, 1.5, 1.6, 4.0, 0.0]])
@@ -199,7 +244,7 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
     frame = KittiDataset(scene, "train", stereo=True)[0]
     calls = []
 
-    def fake_align(self, boxes, inp):  # a known move: 1 m deeper along the left ray, every box fully confirmed
+    def fake_align(self, boxes, inp, labels=None):  # a known move: 1 m deeper along the left ray, every box fully confirmed
         calls.append(len(boxes))
         return type("R", (), {"boxes": slide_along_ray(boxes, inp.P2, 1.0), "contrast": np.ones(len(boxes))})()
 
@@ -239,7 +284,7 @@ def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monke
     n = len(plain["boxes"])
     assert n >= 3
     contrast = np.linspace(0.0, 0.5, n)  # the best box gets none: it ends last (times 1e-3)
-    monkeypatch.setattr(TLNet, "align", lambda self, boxes, inp: type("R", (), {"boxes": boxes.copy(),
+    monkeypatch.setattr(TLNet, "align", lambda self, boxes, inp, labels=None: type("R", (), {"boxes": boxes.copy(),
                                                                                "contrast": contrast})())
     model.cfg.stereo_align = True
     model.cfg.align_nms_iou = 1.0  # no second NMS here (tested below)
@@ -294,7 +339,7 @@ def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
     # in the detector: every detection moved onto the first one's place
     model, inp, plain = _tiny_stereo_detections(scene)
     assert len(plain["boxes"]) >= 2
-    monkeypatch.setattr(TLNet, "align", lambda self, b, inp: type("R", (), {
+    monkeypatch.setattr(TLNet, "align", lambda self, b, inp, labels=None: type("R", (), {
         "boxes": np.repeat(b[:1], len(b), axis=0), "contrast": np.ones(len(b))})())
     model.cfg.stereo_align = True
     out = model.predict(inp)
@@ -332,7 +377,7 @@ def test_voting_after_the_alignment_by_hand(scene, monkeypatch):
     n = len(plain["boxes"])
     assert n >= 2
 
-    def met(self, b, inp):
+    def met(self, b, inp, labels=None):
         moved = np.repeat(b[:1], len(b), axis=0)
         moved[:, 2] += 0.1 * np.arange(len(b))
         return type("R", (), {"boxes": moved, "contrast": np.ones(len(b))})()

@@ -167,6 +167,10 @@ class ModelConfig:
     # many false detections of the models trained here it cost 4 AP_3D@0.5 on the demo
     # (docs/results.md); for a detector whose detections are mostly real
     align_occlusion: bool = False
+    # the rays meet a pedestrian's box shrunk to 0.3 of its width and length and a cyclist's to
+    # 0.2 of its width, where the body and bicycle are (tlnet.model.alignment.SURFACE); off: the
+    # whole box, as for a car (which, with it, found those classes 0.35 m too far)
+    align_surface: bool = True
 
 
 @dataclass
@@ -525,6 +529,7 @@ MODEL_RULES = {
     "align_nms_iou": _IOU,
     "align_vote_iou": _IOU,
     "align_occlusion": _FLAG,
+    "align_surface": _FLAG,
 }
 
 TRAIN_RULES = {
@@ -599,7 +604,8 @@ INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", 
                   "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
                   "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
-                  "align_rescore", "align_nms_iou", "align_vote_iou", "align_occlusion")
+                  "align_rescore", "align_nms_iou", "align_vote_iou", "align_occlusion",
+                  "align_surface")
 # Run settings that inference honours too: the numeric precision and the memory layout.
 INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 

@@ -31,6 +31,15 @@ the curve has a clear minimum (``min_contrast``: the minimum at least that fract
 curve's median cost, and not at an end of the span; a minimum at an end is searched once
 more over a span centred there). Points outside the right image at any candidate are left out.
 
+The surface (``surface``): a car fills its box, but a person's torso and legs fill about a
+third of a pedestrian box's length and width (the box holds the stride and the arms), and a
+bicycle a fifth of a cyclist box's width. Rays that meet the box's faces there meet empty
+space in front of the body, and the depth found is the body's surface pushed back by the
+gap: +0.35 m median for true pedestrian and cyclist boxes (benchmarks/stereo_align.py
+``--class``, docs/results.md). So the rays of step 2 meet the box shrunk about its centre to
+the fractions of :data:`SURFACE` (width, length; per class, in the detector), and the box
+returned keeps its own size.
+
 The heading (``yaws``): where the box's yaw is wrong, so is the depth profile of its surface,
 and the depth found is biased by up to half the difference of its length and width. So the
 heading can be searched too: ``yaws`` headings over 180 degrees, each at a quarter of the
@@ -62,6 +71,18 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry import camera_center, project_box3d_to_2d, slide_along_ray, wrap_angle
+
+
+# (width, length) fractions of an object's KITTI box that its visible surface fills, by type;
+# a type not named fills its box. Measured on the synthetic shapes (tlnet.data.synth.shapes:
+# a walker's torso is 0.26 m of a 0.84 m box length, a bicycle's wheels 0.05 m of a 0.6 m
+# width): docs/results.md, "The alignment's surface for pedestrians and cyclists"
+SURFACE = {"Pedestrian": (0.3, 0.3), "Cyclist": (0.2, 1.0)}
+
+
+def surface_fractions(types) -> np.ndarray:
+    """(N, 2) :data:`SURFACE` fractions (width, length) of N type names (1, 1 where not named)."""
+    return np.array([SURFACE.get(t, (1.0, 1.0)) for t in types], dtype=np.float64).reshape(-1, 2)
 
 
 @dataclass
@@ -194,7 +215,7 @@ def _best(cost: np.ndarray, shifts: np.ndarray, min_contrast: float) -> tuple:
 def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: np.ndarray, P3: np.ndarray,
                 image_size, range_m: float = 2.0, range_frac: float = 0.1, steps: int = 41, grid=(8, 16),
                 region=(0.15, 0.5, 0.85, 0.95), truncate: float = 30.0, min_contrast: float = 0.05,
-                yaws: int = 0, yaw_gain: float = 0.03, occlusion: bool = False) -> AlignResult:
+                yaws: int = 0, yaw_gain: float = 0.03, occlusion: bool = False, surface=None) -> AlignResult:
     """Stereo depth alignment of (N, 7) boxes (module docstring).
 
     left, right: (C, H_in, W_in) images of one frame (the network inputs); P2, P3: (3, 4)
@@ -210,8 +231,14 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
 
     ``occlusion``: afterwards, a box whose points (a tenth or more) see another detection
     more than a metre nearer first has its depth searched again without those points.
+
+    ``surface``: (N, 2) fractions of each box's width and length that the rays meet (module
+    docstring; :func:`surface_fractions`); None: the whole box.
     """
     boxes = np.array(boxes, dtype=np.float64).reshape(-1, 7)  # a copy: rows are replaced below
+    size = boxes[:, 3:6].copy()
+    if surface is not None:  # searched as the shrunk box; returned with its own size (at the end)
+        boxes[:, 4:6] *= np.asarray(surface, dtype=np.float64).reshape(-1, 2)
     given = boxes.copy()
     n = len(boxes)
     h_in, w_in = left.shape[-2:]
@@ -314,6 +341,7 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     out = boxes.copy()
     if moved.any():
         out[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
+    out[:, 3:6] = size
     if occlusion and n > 1:
         # 6. points whose ray meets another detection (at the depth just found for it) more than
         # a metre before this box as it was given see that object, not this one: search the
@@ -328,6 +356,7 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
             out[redo] = boxes[redo]
             back = redo[clear2]
             out[back] = slide_along_ray(boxes[back], P2, dz[back])
+            out[:, 3:6] = size
     return AlignResult(out, dz, moved, searched, cost, contrast)
 
 

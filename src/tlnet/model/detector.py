@@ -38,7 +38,7 @@ from torchvision.ops import roi_align
 from ..config import ModelConfig, class_anchor_cap, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray, wrap_angle
 from . import precision as amp
-from .alignment import align_depth
+from .alignment import align_depth, surface_fractions
 from .anchors import (anchor_grid, centre_cells, decode_refine, encode_refine, encode_rpn, frame_anchors,
                       objectness_targets, to_axis_aligned)
 from .backbone import VGGPyramid
@@ -480,13 +480,19 @@ class TLNet(nn.Module):
 
     # ------------------------------------------------------------------ inference
 
-    def align(self, boxes: np.ndarray, inp: FrameInput):
+    def align(self, boxes: np.ndarray, inp: FrameInput, labels: np.ndarray | None = None):
         """Stereo depth alignment of (N, 7) boxes on the frame's input pair
-        (:func:`tlnet.model.alignment.align_depth`, with the config's search span)."""
+        (:func:`tlnet.model.alignment.align_depth`, with the config's search span); ``labels``
+        (N,): class indices into cfg.classes, for each class's surface (``align_surface``;
+        None: every box is of the first class)."""
         cfg = self.cfg
+        surface = None
+        if cfg.align_surface:
+            idx = np.zeros(len(boxes), np.int64) if labels is None else np.asarray(labels, np.int64)
+            surface = surface_fractions([cfg.classes[k] for k in idx])
         return align_depth(boxes, inp.images[0], inp.images[1], inp.P2, inp.P3, inp.image_size, cfg.align_range,
                            cfg.align_range_frac, cfg.align_steps, yaws=cfg.align_yaws, yaw_gain=cfg.align_yaw_gain,
-                           occlusion=cfg.align_occlusion)
+                           occlusion=cfg.align_occlusion, surface=surface)
 
     @torch.no_grad()
     def detect(self, frames: list) -> list:
@@ -539,7 +545,7 @@ class TLNet(nn.Module):
                 boxes, scores, labels = self.refine_again(refined, ref_map, inp)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):
-                aligned = self.align(boxes, inp)
+                aligned = self.align(boxes, inp, labels)
                 boxes = aligned.boxes
                 if cfg.align_rescore:
                     # the geometric mean of score and contrast: ranked as their product, but on a
