@@ -5,16 +5,17 @@ Usage:
         [--input 832x256] [--noise 0] [--random-yaw] [--yaws 8] [--shifts=-2,-1,-0.5,0,0.5,1,2]
         [--class Car] [--whole-box] [--plot align.png]
 
-No model: every labelled object of ``--class`` (default Car) in the frames (moderate or easier, nearer than ``--max-depth``
-m) is moved along the left camera's ray by each shift, optionally disturbed as a detector's
-box would be (``--noise k``: lateral x error N(0, 0.3k m), yaw error N(0, 0.2k rad), sizes
-times exp(N(0, 0.1k)); ``--random-yaw``: a heading drawn uniformly, as an undertrained
-detector's), and :func:`tlnet.model.alignment.align_depth` moves it back using the
-stereo pair resized to ``--input`` (the network's input; ``model.align_*`` defaults, ``--yaws``
-headings, 0 to keep the given one; the class's surface of
-:data:`tlnet.model.alignment.SURFACE`, or with ``--whole-box`` the whole box). Prints the median and 80th percentile of the depth error
-after the alignment, the median heading-axis error before and after, the share of boxes it
-moved, and the time per box; ``--plot`` draws the cost curves of a few cars.
+No model: every labelled object of ``--class`` (default Car) in the frames (moderate or
+easier, nearer than ``--max-depth`` m) is moved along the left camera's ray by each shift,
+optionally disturbed as a detector's box would be (``--noise k``: lateral x error N(0, 0.3k
+m), yaw error N(0, 0.2k rad), sizes times exp(N(0, 0.1k)); ``--random-yaw``: a heading drawn
+uniformly, as an undertrained detector's), and :func:`tlnet.model.alignment.align_depth`
+moves it back using the stereo pair resized to ``--input`` (the network's input;
+``model.align_*`` defaults, ``--yaws`` headings, 0 to keep the given one; the class's surface
+of :data:`tlnet.model.alignment.SURFACE`, or with ``--whole-box`` the whole box). Prints the
+median and 80th percentile of the depth error after the alignment, the median heading-axis
+error before and after, the share of boxes it moved, and the time per box; ``--plot`` draws
+the cost curves of a few objects.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import torch
 from tlnet.atomic import atomic_path
 from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
-from tlnet.evaluation.kitti import probe_frames
+from tlnet.evaluation.kitti import CLASSES, probe_frames
 from tlnet.geometry import slide_along_ray
 from tlnet.model.alignment import align_depth, surface_fractions
 from tlnet.model.inputs import make_input
@@ -59,7 +60,7 @@ def main() -> None:
     ap.add_argument("--random-yaw", action="store_true")
     ap.add_argument("--yaws", type=int, default=None, help="headings searched (default: model.align_yaws)")
     ap.add_argument("--shifts", default="-2,-1,-0.5,0,0.5,1,2")
-    ap.add_argument("--class", dest="cls", default="Car", help="the KITTI type aligned (default Car)")
+    ap.add_argument("--class", dest="cls", default="Car", choices=CLASSES, help="the class aligned (default Car)")
     ap.add_argument("--whole-box", action="store_true", help="rays meet the whole box, not the class's surface")
     ap.add_argument("--plot", default=None)
     args = ap.parse_args()

@@ -341,7 +341,6 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     out = boxes.copy()
     if moved.any():
         out[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
-    out[:, 3:6] = size
     if occlusion and n > 1:
         # 6. points whose ray meets another detection (at the depth just found for it) more than
         # a metre before this box as it was given see that object, not this one: search the
@@ -356,7 +355,7 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
             out[redo] = boxes[redo]
             back = redo[clear2]
             out[back] = slide_along_ray(boxes[back], P2, dz[back])
-            out[:, 3:6] = size
+    out[:, 3:6] = size  # the occlusion step above compares the searched (shrunk) boxes
     return AlignResult(out, dz, moved, searched, cost, contrast)
 
 
