@@ -2,12 +2,15 @@
 
 Usage:
     python benchmarks/inference_settings.py --checkpoint RUN/final.pt --data ROOT [--split val]
-        [--frames N] [--threads N] [--classes Car,...] --variant "name:model.key=v,model.key=v" [--variant ...]
+        [--frames N] [--threads N] [--classes Car,...] [--set model.key=v ...]
+        --variant "name:model.key=v,model.key=v" [--variant ...]
 
-Every variant (plus ``default``, the checkpoint's own settings) runs over the same
+Every variant (plus ``default``, the checkpoint's own settings and those of ``--set``, which
+every variant starts from) runs over the same
 frames: mean ms/frame of ``model.predict``, the backbone forward timed separately on the
 same inputs (its share is what the rest costs), mean anchors into the RPN, and
-AP_3D at IoU 0.3 and 0.5, AP_BEV at IoU 0.5 and AP_LOC at 1 m, moderate R11, of each class of
+AP_3D at IoU 0.3 and 0.5, AP_BEV at IoU 0.5 (R11 and R40) and AP_LOC at 1 m, moderate R11 unless
+said, of each class of
 ``--classes`` (Car; for Pedestrian and Cyclist KITTI's lower IoU 0.25 replaces 0.3), one row
 each. Only keys listed in
 ``tlnet.config.INFERENCE_KEYS`` may change, as with ``tlnet infer --set``. Choose settings
@@ -17,6 +20,8 @@ on frames the final evaluation does not use (e.g. another ``tlnet synth --seed``
 from __future__ import annotations
 
 import argparse
+from collections import namedtuple
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -28,6 +33,26 @@ from tlnet.inference import load_model, to_objects
 from tlnet.model.detector import make_input
 
 from inference_cost import time_frames  # benchmarks/ is on sys.path when run as a script
+
+
+# what scoring a frame's detections needs of it; the images and inputs are not kept (holding
+# 400 frames' inputs, the script reached 8.5 GB beside two trainings and was killed for memory)
+Scored = namedtuple("Scored", "labels P2 image_size")
+
+
+class LazyInputs(Sequence):
+    """The model inputs of frames 0..n-1 of a dataset, built anew on each access."""
+
+    def __init__(self, ds, n: int, cfg):
+        self.ds, self.n, self.cfg = ds, n, cfg
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return make_input(self.ds[i], self.cfg)
 
 
 def parse_variant(text: str) -> tuple:
@@ -57,7 +82,8 @@ def run_variant(model, frames, inputs, overrides, base_cfg, classes=("Car",)) ->
         ap = result[cls]
         out[cls] = {"ms": 1000 * tot, "outside": 100 * (tot - bb) / tot, "anchors": float(np.mean(anchors)),
                     "3d03": ap["3d"][low_iou(cls)]["R11"]["moderate"], "3d": ap["3d"]["0.5"]["R11"]["moderate"],
-                    "bev": ap["bev"]["0.5"]["R11"]["moderate"], "loc": ap["loc"]["1.0"]["R11"]["moderate"]}
+                    "bev": ap["bev"]["0.5"]["R11"]["moderate"],
+                    "bev40": ap["bev"]["0.5"]["R40"]["moderate"], "loc": ap["loc"]["1.0"]["R11"]["moderate"]}
     return out
 
 
@@ -70,6 +96,8 @@ def main() -> None:
     ap.add_argument("--variant", action="append", default=[], help='"name:model.key=v,model.key=v"')
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
     ap.add_argument("--classes", default="Car", help="comma-separated classes scored (of the model's classes)")
+    ap.add_argument("--set", action="append", default=[], dest="base",
+                    help="model.key=v every variant (and default) starts from")
     args = ap.parse_args()
     provenance.use_threads(args.threads)
     model, cfg = load_model(args.checkpoint, "cpu")
@@ -78,17 +106,19 @@ def main() -> None:
         ap.error(f"--classes {args.classes}: the checkpoint's classes are {', '.join(cfg.model.classes)}")
     ds = KittiDataset(args.data, args.split, stereo=cfg.model.mode == "stereo")
     n = len(ds) if args.frames <= 0 else min(args.frames, len(ds))
-    frames = [ds[i] for i in range(n)]
-    inputs = [make_input(f, cfg.model) for f in frames]
+    frames = [Scored(f.labels, f.P2, f.image_size) for f in (ds[i] for i in range(n))]
+    inputs = LazyInputs(ds, n, cfg.model)
     print(provenance.describe(model.precision))
     print(f"{args.checkpoint} ({cfg.model.mode}), {n} frames of {args.split}")
     print("| variant | settings | class | ms/frame | outside backbone | anchors | AP_3D@0.3 (Car) or @0.25 | "
-          "AP_3D@0.5 | AP_BEV@0.5 | AP_LOC@1m |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "AP_3D@0.5 | AP_BEV@0.5 | AP_BEV@0.5 R40 | AP_LOC@1m |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    if args.base:
+        print(f"every row also: {' '.join(args.base)}")
     for name, overrides in [("default", [])] + [parse_variant(v) for v in args.variant]:
-        for cls, r in run_variant(model, frames, inputs, overrides, cfg, classes).items():
+        for cls, r in run_variant(model, frames, inputs, args.base + overrides, cfg, classes).items():
             print(f"| {name} | {' '.join(overrides) or '-'} | {cls} | {r['ms']:.1f} | {r['outside']:.1f} % | "
-                  f"{r['anchors']:.0f} | {r['3d03']:.2f} | {r['3d']:.2f} | {r['bev']:.2f} | {r['loc']:.2f} |", flush=True)
+                  f"{r['anchors']:.0f} | {r['3d03']:.2f} | {r['3d']:.2f} | {r['bev']:.2f} | {r['bev40']:.2f} | {r['loc']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -222,6 +222,72 @@ def test_detections_use_each_class_score_and_deltas_and_suppress_within_a_class(
     assert not any((lab == 0) and abs(s - 0.3) < 1e-3 for lab, s in zip(labels, scores))
 
 
+def test_best_class_assignment_outputs_each_proposal_once_as_its_most_probable_class():
+    """class_assign "every": each of K proposals is a box of each of the C classes (C * K rows);
+    "best": only the row of its most probable non-background class, even where background is
+    more probable still (the score threshold decides those), with the same box and score."""
+    from tlnet.model.postprocess import refined_boxes
+
+    cfg = make_config("tiny", [THREE]).model
+    props = np.array([[0.0, 1.65, 10.0, 1.5, 1.6, 3.9, 0.0], [3.0, 1.65, 15.0, 1.7, 0.6, 0.8, 0.0],
+                      [-4.0, 1.65, 20.0, 1.7, 0.6, 1.8, 0.0], [6.0, 1.65, 30.0, 1.7, 0.6, 0.8, 0.0]])
+    # best non-background class: Car, Pedestrian, Cyclist (behind a likelier background), Pedestrian
+    probs = torch.tensor([[0.1, 0.5, 0.3, 0.1], [0.1, 0.2, 0.6, 0.1], [0.7, 0.05, 0.1, 0.15],
+                          [0.2, 0.1, 0.4, 0.3]])
+    box = torch.linspace(-0.3, 0.3, 4 * 18).view(4, 18)
+    ori = torch.zeros(4, 6)
+    ori[:, 0::2] = 1.0
+    every = refined_boxes(props, torch.log(probs), box, ori, cfg)
+    cfg.class_assign = "best"
+    best = refined_boxes(props, torch.log(probs), box, ori, cfg)
+    assert len(every[0]) == 12 and best[2].tolist() == [0, 1, 1, 2]  # class by class: props 0 | 1, 3 | 2
+    np.testing.assert_allclose(best[1], [0.5, 0.6, 0.4, 0.15], rtol=1e-6)
+    for row, (k, i) in enumerate([(0, 0), (1, 1), (1, 3), (2, 2)]):  # the same box as "every"'s row
+        np.testing.assert_array_equal(best[0][row], every[0][4 * k + i])
+    cfg.score_threshold = 0.2  # proposal 2's cyclist (0.15) is dropped, as under "every"
+    kept = detections(props, torch.log(probs), box, ori, cfg)
+    assert sorted(np.round(kept[1], 2).tolist()) == [0.4, 0.5, 0.6]
+
+
+def test_the_per_class_balanced_loss_weighs_each_class_present_alike():
+    """Row i's logit is L_i at its own label and 0 at the 3 others, so its cross-entropy is
+    log(e^L_i + 3) - L_i. Negatives (0) are averaged apart in both losses; the positives are
+    averaged over all of them, or per class (1: three rows, 3: one) and then over classes."""
+    from tlnet.model.losses import balanced_ce
+
+    labels = torch.tensor([0, 0, 1, 1, 1, 3])
+    L = torch.tensor([2.0, 0.0, 1.0, 3.0, -1.0, 0.5])
+    logits = torch.zeros(6, 4)
+    logits[torch.arange(6), labels] = L
+    ce = [math.log(math.exp(v) + 3) - v for v in L.tolist()]
+    neg, car, cyc = (ce[0] + ce[1]) / 2, sum(ce[2:5]) / 3, ce[5]
+    assert balanced_ce(logits, labels).item() == pytest.approx(neg + sum(ce[2:]) / 4, rel=1e-6)
+    assert balanced_ce(logits, labels, per_class=True).item() == pytest.approx(neg + (car + cyc) / 2, rel=1e-6)
+    one = torch.tensor([0, 0, 1, 1, 1, 1])  # a single class: the two losses are one
+    assert balanced_ce(logits, one, True).item() == pytest.approx(balanced_ce(logits, one).item(), rel=1e-6)
+    assert balanced_ce(logits, torch.zeros(6, dtype=torch.long), True).item() == pytest.approx(
+        sum(math.log(math.exp(logits[i, 0].item()) + sum(math.exp(x) for x in logits[i, 1:].tolist()))
+            - logits[i, 0].item() for i in range(6)) / 6, rel=1e-6)
+
+
+def test_the_refinement_loss_is_balanced_per_class_by_its_setting(scene, monkeypatch):
+    """model.refine_class_balance reaches the refinement's loss (the RPN's stays as it was)."""
+    import tlnet.model.detector as det
+
+    real, seen = det.balanced_ce, []
+    monkeypatch.setattr(det, "balanced_ce", lambda lg, lb, per_class=False: seen.append(per_class) or
+                        real(lg, lb, per_class))
+    calls = {}
+    for flag in ("false", "true"):
+        cfg = make_config("tiny", [THREE, f"model.refine_class_balance={flag}"], mode="stereo").model
+        torch.manual_seed(0)
+        seen.clear()
+        TLNet(cfg).forward_train(make_input(KittiDataset(scene, "train", stereo=True)[0], cfg), stage=3,
+                                 rng=np.random.default_rng(0))
+        calls[flag] = list(seen)
+    assert calls["false"] == [False, False] and calls["true"] == [False, True]  # RPN, then refinement
+
+
 def test_a_three_class_model_trains_and_writes_class_names(scene, tmp_path):
     out = tmp_path / "run"
     res = train(make_config("tiny", [THREE, "train.stage_iters=2,2,3,1"], mode="stereo"), scene, "train", out,

@@ -97,6 +97,11 @@ class ModelConfig:
     refine_batch: int = 1024
     refine_pos_fraction: float = 0.5
     add_gt_proposals: bool = True  # training: ground truths join the proposals
+    # beyond the paper (several classes, training only): the refinement's classification loss
+    # averages its positives per class, then over the classes in the batch, instead of over all
+    # positives, where cars outnumber cyclists 25 to 1 (docs/results.md, issue 18). Off: the
+    # official code's loss
+    refine_class_balance: bool = False
     # training: each ground truth also joins the proposals this many times slid along the
     # left camera's ray by a depth drawn uniformly from +-refine_depth_jitter metres, and the
     # box regression always learns to bring these back (whatever their IoU). Without them the
@@ -126,6 +131,11 @@ class ModelConfig:
     refine_iterate: str = "off"
     final_topk: int = 100
     score_threshold: float = 0.05
+    # beyond the paper (several classes only): which classes a refined proposal is output as.
+    # "every": one box per class, scored by that class's probability (Faster R-CNN); "best":
+    # one box, of its most probable non-background class (the official AVOD-based code). On
+    # held-out scenes the two differed by at most 0.25 AP in any class (docs/results.md, issue 18)
+    class_assign: str = "every"
     dropout: float = 0.5
     # -- TLNet stereo fusion
     fusion_rpn: str = "reweight"  # "reweight" | "add" | "concat"
@@ -503,6 +513,7 @@ MODEL_RULES = {
     "refine_batch": _integer(1),
     "refine_pos_fraction": _FRACTION,
     "add_gt_proposals": _FLAG,
+    "refine_class_balance": _FLAG,
     "refine_jitter_copies": _integer(0, " (0: none)"),
     "refine_depth_jitter": _non_negative(),
     "refine_gt_copies": _integer(0, " (0: none)"),
@@ -513,6 +524,7 @@ MODEL_RULES = {
     "final_vote_iou": _IOU,
     "refine_iterate": _one_of("off", "score", "box"),
     "score_threshold": _between(0, 1),
+    "class_assign": _one_of("every", "best"),
     "dropout": _between(0, 1, below_hi=True),  # 1 would zero every activation
     "fusion_rpn": _one_of("reweight", "add", "concat"),
     "fusion_refine": _one_of("reweight", "add", "concat"),
@@ -602,7 +614,7 @@ LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_m
 INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "anchor_cap_by_area",
                   "roi_sampling", "rpn_nms_iou", "rpn_pre_nms", "rpn_topk",
                   "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
-                  "stereo_align",
+                  "class_assign", "stereo_align",
                   "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
                   "align_rescore", "align_nms_iou", "align_vote_iou", "align_occlusion",
                   "align_surface")

@@ -379,7 +379,7 @@ class TLNet(nn.Module):
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             # label k + 1 = cfg.classes[k]; 0 background
             labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
-            losses["refine_cls"] = balanced_ce(cls[: len(sel)], labels)
+            losses["refine_cls"] = balanced_ce(cls[: len(sel)], labels, cfg.refine_class_balance)
             if len(reg_boxes):
                 t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation)).float()
                 t = t.to(self.device)

@@ -81,14 +81,18 @@ def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: tor
 def refined_boxes(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor,
                   cfg: ModelConfig) -> tuple:
     """Every proposal decoded for every class, before any NMS: ((C * K, 7) boxes, (C * K,)
-    float64 scores, (C * K,) class indices), class by class (C = number of classes)."""
+    float64 scores, (C * K,) class indices), class by class (C = number of classes). With
+    ``cfg.class_assign == "best"`` only each proposal's most probable non-background class is
+    kept: at most K rows, still class by class (ties go to the first class)."""
     probs = torch.softmax(cls, 1).cpu()
+    best = probs[:, 1:].argmax(1).numpy() if cfg.class_assign == "best" else None
     out_boxes, out_scores, out_labels = [], [], []
     for k in range(probs.shape[1] - 1):
-        rows = np.full(len(props), k)
-        deltas = torch.cat([class_rows(box, rows, 6), class_rows(ori, rows, 2)], 1).double().cpu().numpy()
-        out_boxes.append(decode_refine(props, deltas, cfg.orientation))
-        out_scores.append(probs[:, 1 + k].numpy().astype(np.float64))
+        mine = np.arange(len(props)) if best is None else np.flatnonzero(best == k)
+        rows, idx = np.full(len(mine), k), torch.as_tensor(mine, device=box.device)
+        deltas = torch.cat([class_rows(box[idx], rows, 6), class_rows(ori[idx], rows, 2)], 1).double().cpu().numpy()
+        out_boxes.append(decode_refine(props[mine], deltas, cfg.orientation))
+        out_scores.append(probs[mine, 1 + k].numpy().astype(np.float64))
         out_labels.append(rows.astype(np.int64))
     return tuple(np.concatenate(a) for a in (out_boxes, out_scores, out_labels))
 
