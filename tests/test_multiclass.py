@@ -192,6 +192,44 @@ def test_per_class_rpn_sampling_is_on_and_older_checkpoints_keep_one_draw():
     assert make_config("cpu", [THREE, "model.rpn_sample_per_class=false"]).model.rpn_sample_per_class is False
 
 
+def test_the_rpn_reads_each_anchors_own_class_outputs(scene):
+    """model.rpn_class_outputs: the RPN head gives 2 logits and 6 offsets per class, and each
+    anchor gets its class's block; off (and for one class) the head is the paper's."""
+    torch.manual_seed(0)
+    model = TLNet(make_config("tiny", [THREE, "model.rpn_class_outputs=true"], mode="stereo").model).eval()
+    assert model.rpn.cls[-1].out_features == 6 and model.rpn.reg[-1].out_features == 18
+    x = torch.randn(5, model.rpn.cls[0][0].in_features)
+    labels = np.array([2, 0, 1, 1, 0])
+    logits, deltas = model.run_rpn(x, labels)
+    full_l, full_d = model.rpn(x)
+    for i, k in enumerate(labels):
+        torch.testing.assert_close(logits[i], full_l[i, 2 * k: 2 * k + 2])
+        torch.testing.assert_close(deltas[i], full_d[i, 6 * k: 6 * k + 6])
+    # off, and for a Car-only model whatever the setting: one block, returned as it is
+    for overrides in ([THREE], ["model.rpn_class_outputs=true"]):
+        plain = TLNet(make_config("tiny", overrides, mode="stereo").model).eval()
+        assert plain.rpn.cls[-1].out_features == 2 and plain.rpn.reg[-1].out_features == 6
+        xp = torch.randn(3, plain.rpn.cls[0][0].in_features)
+        torch.testing.assert_close(plain.run_rpn(xp, np.array([0, 0, 0]))[0], plain.rpn(xp)[0])
+    # training: the loss reaches only the blocks of the classes the sampled anchors have
+    cfg = make_config("tiny", [THREE, "model.rpn_class_outputs=true"], mode="stereo").model
+    model = TLNet(cfg)
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
+    losses = model.forward_train(inp, stage=3, rng=np.random.default_rng(0))
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["rpn_cls"].backward()
+    g = model.rpn.cls[-1].weight.grad.abs().sum(1).reshape(3, 2).sum(1)
+    assert (g > 0).all()  # the scene has anchors of all three classes
+    model.zero_grad()
+    model.run_rpn(torch.randn(4, x.shape[1]), np.array([1, 1, 1, 1]))[0].sum().backward()
+    g = model.rpn.cls[-1].weight.grad.abs().sum(1).reshape(3, 2).sum(1)
+    assert g[0] == 0 and g[2] == 0 and g[1] > 0  # pedestrian anchors train the pedestrian block only
+    # an older checkpoint (no such key) has the shared head
+    d = make_config("cpu", [THREE]).to_dict()
+    del d["model"]["rpn_class_outputs"]
+    assert config_from_dict(d).model.rpn_class_outputs is False
+
+
 def test_class_rows_take_each_rows_block():
     x = torch.arange(2 * 3 * 6, dtype=torch.float32).view(2, 18)
     out = class_rows(x, [2, 0], 6)

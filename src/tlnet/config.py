@@ -85,6 +85,12 @@ class ModelConfig:
     # negatives (docs/results.md). False: one draw over all anchors (checkpoints written
     # before this setting)
     rpn_sample_per_class: bool = True
+    # beyond the paper (models of several classes): the RPN head gives each class its own
+    # objectness and box offsets, and an anchor reads those of its class (as Faster R-CNN's
+    # RPN has outputs per anchor shape). One shared objectness must tell from a 5x5 crop
+    # alone whether a cyclist-sized box on a pedestrian is "its" object; shared, half the
+    # synthetic cyclists had no proposal at all (docs/results.md). One class: no change
+    rpn_class_outputs: bool = False
     rpn_nms_iou: float = 0.8
     rpn_pre_nms: int = 6000  # best-scoring boxes entering the RPN NMS
     rpn_topk: int = 1024  # K proposals, training and inference (paper)
@@ -495,6 +501,7 @@ MODEL_RULES = {
     "max_anchors": _integer(1),
     "anchor_cap_by_area": _FLAG,
     "rpn_sample_per_class": _FLAG,
+    "rpn_class_outputs": _FLAG,
     "rpn_roi_size": _integer(1),
     "roi_sampling": _integer(1),
     "rpn_fc": _integer(1),
@@ -606,7 +613,8 @@ def validate(cfg: Config) -> None:
 # trained with this value (not with today's default).
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
                            "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0,
-                           "anchor_cap_by_area": False, "rpn_sample_per_class": False},
+                           "anchor_cap_by_area": False, "rpn_sample_per_class": False,
+                           "rpn_class_outputs": False},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones

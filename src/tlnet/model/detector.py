@@ -68,7 +68,8 @@ class TLNet(nn.Module):
         self.bottleneck = nn.Sequential(nn.Conv2d(cfg.pyramid_channels, cfg.rpn_channels, 1), nn.ReLU(inplace=True))
         rpn_c = fused_channels(cfg.rpn_channels, cfg.fusion_rpn) if self.stereo else cfg.rpn_channels
         ref_c = fused_channels(cfg.pyramid_channels, cfg.fusion_refine) if self.stereo else cfg.pyramid_channels
-        self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout)
+        self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout,
+                           len(cfg.classes) if cfg.rpn_class_outputs else 1)
         self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
                                  cfg.refine_fc_layers, cfg.dropout)
         for m in (self.objectness, self.bottleneck[0]):
@@ -103,6 +104,14 @@ class TLNet(nn.Module):
         with self._amp():
             out = head(x)
         return tuple(o.float() for o in out)
+
+    def run_rpn(self, x: torch.Tensor, labels: np.ndarray) -> tuple:
+        """The RPN head on (A, ...) RoI features of anchors of classes (A,): ((A, 2) logits,
+        (A, 6) offsets), each anchor's own class's block under ``rpn_class_outputs``."""
+        logits, deltas = self.run_head(self.rpn, x)
+        if logits.shape[1] == 2:
+            return logits, deltas
+        return class_rows(logits, labels, 2), class_rows(deltas, labels, 6)
 
     def features(self, frames) -> tuple:
         """The CNN on a batch (a FrameInput or a list of them): (pool5, feature map, objectness
@@ -345,7 +354,7 @@ class TLNet(nn.Module):
             x = self.roi_features(rpn_map, None, inp, "rpn", rois[:, torch.from_numpy(sel).to(self.device)])
         with self._part("RPN head + loss"):
             # the loss needs gradients on the sampled anchors only
-            s_logits, s_deltas = self.run_head(self.rpn, x)
+            s_logits, s_deltas = self.run_rpn(x, anchor_labels[sel])
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             labels[: len(pos_idx)] = 1
             losses["rpn_cls"] = balanced_ce(s_logits, labels)
@@ -407,8 +416,8 @@ class TLNet(nn.Module):
             self.rpn.eval()
             try:
                 with torch.no_grad():
-                    logits, deltas = self.run_head(self.rpn,
-                                                   self.roi_features(rpn_map.detach(), None, inp, "rpn", rois))
+                    logits, deltas = self.run_rpn(self.roi_features(rpn_map.detach(), None, inp, "rpn", rois),
+                                                  anchor_labels)
             finally:
                 self.rpn.train(rpn_mode)
         with self._part("proposals"):
@@ -527,7 +536,7 @@ class TLNet(nn.Module):
         with self._part("RPN RoIAlign (+ fusion)"):
             x = self.roi_features(rpn_map, anchors, inp, "rpn")
         with self._part("RPN head"):
-            logits, deltas = self.run_head(self.rpn, x)
+            logits, deltas = self.run_rpn(x, anchor_labels)
         with self._part("RPN decoding + NMS + top K"):
             props, _, _ = proposals(anchors, logits, deltas, cfg, anchor_labels)
         if len(props) == 0:
