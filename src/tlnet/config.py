@@ -88,8 +88,9 @@ class ModelConfig:
     # beyond the paper (models of several classes): the RPN head gives each class its own
     # objectness and box offsets, and an anchor reads those of its class (as Faster R-CNN's
     # RPN has outputs per anchor shape). One shared objectness must tell from a 5x5 crop
-    # alone whether a cyclist-sized box on a pedestrian is "its" object; shared, half the
-    # synthetic cyclists had no proposal at all (docs/results.md). One class: no change
+    # alone whether a cyclist-sized box on a pedestrian is "its" object. Off by default: it
+    # raised the small classes' proposal recall but no AP (one seed, docs/results.md). One
+    # class: no change
     rpn_class_outputs: bool = False
     rpn_nms_iou: float = 0.8
     rpn_pre_nms: int = 6000  # best-scoring boxes entering the RPN NMS

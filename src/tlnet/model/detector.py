@@ -109,9 +109,7 @@ class TLNet(nn.Module):
         """The RPN head on (A, ...) RoI features of anchors of classes (A,): ((A, 2) logits,
         (A, 6) offsets), each anchor's own class's block under ``rpn_class_outputs``."""
         logits, deltas = self.run_head(self.rpn, x)
-        if logits.shape[1] == 2:
-            return logits, deltas
-        return class_rows(logits, labels, 2), class_rows(deltas, labels, 6)
+        return class_rows(logits, labels, 2), class_rows(deltas, labels, 6)  # one block: as they are
 
     def features(self, frames) -> tuple:
         """The CNN on a batch (a FrameInput or a list of them): (pool5, feature map, objectness
