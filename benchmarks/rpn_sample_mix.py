@@ -15,7 +15,10 @@ the same anchors.
 (``TLNet.match_refine``): the RPN's proposals on every kept anchor, the ground truths and
 their ``refine_gt_copies``, matched to any class's ground truth. Per class (the class of the
 matched ground truth): positives among the proposals, positives among the truths and their
-copies, and the positives of the mini-batch; negatives have no class and are counted once.
+copies, the positives of the mini-batch, and the near misses: negatives (of all the boxes,
+not only the mini-batch's) at IoU >= 0.25 with a ground truth of the class, crops that show
+most of the object but train as background. The mini-batch's negatives have no class and
+are counted once.
 """
 
 from __future__ import annotations
@@ -26,27 +29,33 @@ import numpy as np
 import torch
 
 from tlnet import provenance
-from tlnet.config import apply_override, validate
+from tlnet.config import apply_override, refine_iou_small, validate
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
 from tlnet.model.detector import make_input
+from tlnet.model.anchors import iou_bev_axis_aligned, to_axis_aligned
 from tlnet.model.matching import sample
 
 COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
 REFINE_COLUMNS = ("objects", "positive proposals", "positive truths and copies", "batch positives",
-                  "batch negatives (all classes)")
+                  "near-miss negatives", "batch negatives (all classes)")
+NEAR_MISS_IOU = 0.25  # a negative this close to a ground truth shows most of the object
 
 
 def refine_counts(model, inp, anchors, labels, feat, rng) -> np.ndarray:
-    """(classes, 5) counts of REFINE_COLUMNS for one frame, the refinement's training draw."""
+    """(classes, 6) counts of REFINE_COLUMNS for one frame, the refinement's training draw."""
     m = model.cfg
     props = model.training_proposals(anchors, labels, model.project_rois(anchors, inp), model.rpn_map(feat), inp)
-    boxes, pos, neg, best = model.match_refine(props, inp.gt_boxes, rng)
+    boxes, pos, neg, best = model.match_refine(props, inp.gt_boxes, rng, inp.gt_labels)
     p, q = sample(pos, neg, m.refine_batch, m.refine_pos_fraction, rng)
     cls = inp.gt_labels[best] if len(inp.gt_boxes) else np.full(len(boxes), -1)
+    near = np.zeros(len(boxes), bool)
+    if len(inp.gt_boxes) and len(boxes):
+        iou = iou_bev_axis_aligned(to_axis_aligned(boxes), to_axis_aligned(inp.gt_boxes))
+        near = neg & (iou[np.arange(len(boxes)), best] >= NEAR_MISS_IOU)
     from_rpn = np.arange(len(boxes)) < len(props)
     return np.array([[(inp.gt_labels == k).sum(), (pos & from_rpn & (cls == k)).sum(),
-                      (pos & ~from_rpn & (cls == k)).sum(), (cls[p] == k).sum(), len(q)]
+                      (pos & ~from_rpn & (cls == k)).sum(), (cls[p] == k).sum(), (near & (cls == k)).sum(), len(q)]
                      for k in range(len(m.classes))])
 
 
@@ -91,7 +100,7 @@ def main() -> None:
               f"{m.rpn_pos_fraction}, rpn_sample_per_class {m.rpn_sample_per_class}; per frame:")
     else:
         print(f"{args.checkpoint}: {n} frames of {args.split}, refinement: refine_batch {m.refine_batch}, "
-              f"refine_pos_iou {m.refine_pos_iou}, add_gt_proposals {m.add_gt_proposals}, refine_gt_copies "
+              f"refine_pos_iou {m.refine_pos_iou}, small classes' (pos, neg) {refine_iou_small(m)}, add_gt_proposals {m.add_gt_proposals}, refine_gt_copies "
               f"{m.refine_gt_copies}; per frame:")
     print("| class | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")

@@ -197,10 +197,11 @@ def test_refinement_mix_counts_the_truths_and_their_copies(scene):
             _, feat, obj = model.features([inp])
             anchors, labels = model.select_anchors(torch.softmax(obj[0], 0)[1].numpy(), inp, with_classes=True)
             counts = mix.refine_counts(model, inp, anchors, labels, feat, np.random.default_rng(0))
-        objects, from_rpn, truths, batch_pos, batch_neg = counts[0]
+        objects, from_rpn, truths, batch_pos, near_miss, batch_neg = counts[0]
         assert objects == 2 and truths == 2 * per_car
         assert batch_pos == min(from_rpn + truths, cfg.model.refine_batch * cfg.model.refine_pos_fraction)
         assert 0 < batch_neg <= cfg.model.refine_batch - batch_pos
+        assert 0 <= near_miss <= from_rpn + truths + len(anchors)
 
 
 def test_top_detections_tells_what_each_detection_lies_on():

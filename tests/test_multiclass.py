@@ -12,9 +12,10 @@ import torch
 
 from tlnet.cli import main as cli_main
 from tlnet.config import (KITTI_MEAN_SIZES, class_anchor_cap, class_sizes, class_stride, config_from_dict,
-                          make_config)
+                          make_config, refine_iou_small)
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import Objects, read_labels, write_labels
+from tlnet.errors import TLNetError
 from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 from tlnet.inference import predict_frame
 from tlnet.model.detector import TLNet, make_input
@@ -115,6 +116,57 @@ def test_an_anchor_matches_ground_truth_of_its_own_class_only():
     # without labels (the refinement) both boxes match the car (IoU 1 and 0.089 -> the car is best for box 0)
     pos, neg, best = match(boxes, gt, 0.5, 0.3)
     assert pos.tolist() == [True, True] and best.tolist() == [0, 1]
+
+
+def test_the_small_classes_refinement_thresholds_judge_their_proposals_only():
+    # the pedestrian (0.84 m long along x, 0.66 m wide) and a car (3.9 x 1.6) far apart;
+    # proposals slid along x. By hand, axis-aligned BEV IoU of a box slid by d along its
+    # length l (width w): (l - d) w / (2 l w - (l - d) w):
+    #   pedestrian 0.3 m: 0.54 * 0.66 / (1.1088 - 0.3564) = 0.4737
+    #   pedestrian 0.4 m: 0.44 * 0.66 / (1.1088 - 0.2904) = 0.3548
+    #   pedestrian 0.5 m: 0.34 * 0.66 / (1.1088 - 0.2244) = 0.2537
+    #   car 1.2 m: 2.7 * 1.6 / (12.48 - 4.32) = 0.5294
+    iou = lambda d, l, w: (l - d) * w / (2 * l * w - (l - d) * w)
+    assert [round(iou(d, 0.84, 0.66), 4) for d in (0.3, 0.4, 0.5)] == [0.4737, 0.3548, 0.2537]
+    assert round(iou(1.2, 3.9, 1.6), 4) == 0.5294
+    car = np.array([-10.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0])
+    gt, labels = np.stack([car, PED]), np.array([0, 1])
+    props = np.stack([PED + [d, 0, 0, 0, 0, 0, 0] for d in (0.3, 0.4, 0.5)] + [car + [1.2, 0, 0, 0, 0, 0, 0]])
+    base = ["model.classes=Car,Pedestrian", "model.add_gt_proposals=false", "model.refine_gt_copies=0"]
+    rng = np.random.default_rng(0)
+    # the paper's 0.6 / 0.5 for every class: the pedestrian's three near misses train as
+    # background; the car's 0.53 is neither
+    model = TLNet(make_config("tiny", base).model)
+    _, pos, neg, best = model.match_refine(props, gt, rng, labels)
+    assert pos.tolist() == [False] * 4 and neg.tolist() == [True, True, True, False]
+    assert best.tolist() == [1, 1, 1, 0]
+    # small classes at 0.45 / 0.3: 0.47 positive, 0.35 neither, 0.25 negative; the car's
+    # thresholds stay (0.53 is still neither, though above 0.45)
+    model = TLNet(make_config("tiny", base + ["model.refine_pos_iou_small=0.45",
+                                              "model.refine_neg_iou_small=0.3"]).model)
+    _, pos, neg, _ = model.match_refine(props, gt, rng, labels)
+    assert pos.tolist() == [True, False, False, False] and neg.tolist() == [False, False, True, False]
+    # a Car-only model's ground truths are all of the first class: the small values never apply
+    car_only = TLNet(make_config("tiny", ["model.add_gt_proposals=false", "model.refine_pos_iou_small=0.45",
+                                          "model.refine_neg_iou_small=0.3"]).model)
+    _, pos, neg, _ = car_only.match_refine(props, gt, rng)
+    assert pos.tolist() == [False] * 4 and neg.tolist() == [True, True, True, False]
+    # 0 means the Car value; one unset falls back on its own, and neg above pos is refused
+    m = make_config("tiny", base + ["model.refine_pos_iou_small=0.55"]).model
+    assert refine_iou_small(m) == (0.55, 0.5) and refine_iou_small(make_config("tiny", base).model) == (0.6, 0.5)
+    with pytest.raises(TLNetError, match=r"refine_neg_iou_small must be <= .*, got 0.5 > 0.45"):
+        make_config("tiny", base + ["model.refine_pos_iou_small=0.45"])
+
+
+def test_match_takes_a_threshold_per_ground_truth():
+    # two ground truths, one box on each at IoU 1 and one at 0.4737 (the pedestrian slid 0.3 m):
+    # thresholds per ground truth judge each box by its best one's
+    gt = np.stack([PED, PED + [5.0, 0, 0, 0, 0, 0, 0]])
+    boxes = np.stack([PED + [0.3, 0, 0, 0, 0, 0, 0], gt[1] + [0.3, 0, 0, 0, 0, 0, 0]])
+    pos, neg, best = match(boxes, gt, np.array([0.6, 0.45]), np.array([0.5, 0.3]))
+    assert best.tolist() == [0, 1] and pos.tolist() == [False, True] and neg.tolist() == [True, False]
+    # numbers and arrays mix; the same numbers for both give the scalar rule's result
+    assert match(boxes, gt, np.array([0.6, 0.6]), 0.5)[1].tolist() == match(boxes, gt, 0.6, 0.5)[1].tolist()
 
 
 def _pools(counts):

@@ -116,8 +116,9 @@ def _stages(model, inp, proposals):
 @pytest.mark.parametrize("mode", ["mono", "stereo"])
 def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
     """bf16 rounds activations to 8 mantissa bits (0.4 %). On the same weights and inputs
-    it moves the objectness and scores by at most 0.03 and the refined boxes by at most
-    5 cm (centre and size) and 0.02 rad, for the same proposals. The final detections then
+    it moves the objectness and scores by at most 0.03 (the RPN's, 99 % of them by at most
+    0.02 and all by at most 0.06) and the refined boxes by at most
+    5 cm (centre), 2 % (size) and 0.05 rad, for the same proposals. The final detections then
     differ only where two boxes nearly tie in NMS: most of fp32's best ten reappear within 5 cm."""
     model, inp = _trained(scene, mode)
     model.set_precision("fp32")
@@ -129,11 +130,20 @@ def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
     p16, a16, r16, b16, s16 = _stages(model, inp, props)
     assert np.abs(p16 - p32).max() < 0.03
     assert np.array_equal(a16, a32)  # the same anchors pass the filter
-    assert np.abs(r16 - r32).max() < 0.03
+    # the RPN's scores of 2,000 anchors: a few near 0.5, where a score moves most with its logit
+    # (by a quarter of the logit's error), moved by up to 0.034 with one thread's weights
+    d = np.abs(r16 - r32)
+    assert d.max() < 0.06 and np.quantile(d, 0.99) < 0.02
     assert np.abs(s16 - s32).max() < 0.03
-    assert np.abs(b16[:, :6] - b32[:, :6]).max() < 0.05
+    assert np.abs(b16[:, :3] - b32[:, :3]).max() < 0.05
+    # sizes decode as exp(delta) x anchor size, so their rounding error grows with the size: an
+    # untrained proposal can come out 14 m long, where 1 % (the most measured, with one thread's
+    # weights) is 11 cm
+    assert (np.abs(b16[:, 3:6] - b32[:, 3:6]) / b32[:, 3:6]).max() < 0.02
     dyaw = (b16[:, 6] - b32[:, 6] + np.pi) % (2 * np.pi) - np.pi
-    assert np.abs(dyaw).max() < 0.02
+    # the heading is the angle of a regressed vector, which a short vector turns most: up to
+    # 0.026 rad with one thread's weights, 0.006 for all but a few
+    assert np.abs(dyaw).max() < 0.05 and np.quantile(np.abs(dyaw), 0.9) < 0.01
     best = ref["boxes"][:10]
     twins = [np.linalg.norm(out["boxes"][:, [0, 2]] - b[[0, 2]], axis=1).min() < 0.05 for b in best]
     assert len(best) >= 4 and np.mean(twins) >= 0.6, twins

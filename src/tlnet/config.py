@@ -101,6 +101,13 @@ class ModelConfig:
     refine_fc_layers: int = 3
     refine_pos_iou: float = 0.6
     refine_neg_iou: float = 0.5
+    # beyond the paper (training): the thresholds for proposals whose best ground truth is a
+    # Pedestrian or Cyclist; 0: refine_pos_iou / refine_neg_iou. A 0.6 m wide box 0.15 m
+    # off across is already below IoU 0.6, so the RPN leaves such an object almost no
+    # positives, and its near misses (IoU 0.3-0.5), crops that show the whole object, train
+    # as background
+    refine_pos_iou_small: float = 0.0
+    refine_neg_iou_small: float = 0.0
     refine_batch: int = 1024
     refine_pos_fraction: float = 0.5
     add_gt_proposals: bool = True  # training: ground truths join the proposals
@@ -365,6 +372,11 @@ def class_stride(m, cls: str) -> float:
     return m.anchor_stride_small if cls in SMALL_CLASSES and m.anchor_stride_small > 0 else m.anchor_stride
 
 
+def refine_iou_small(m) -> tuple:
+    """(pos, neg): the refinement's IoU thresholds for Pedestrian and Cyclist ground truths."""
+    return (m.refine_pos_iou_small or m.refine_pos_iou, m.refine_neg_iou_small or m.refine_neg_iou)
+
+
 def class_anchor_cap(m, cls: str) -> int:
     """How many anchors of one class the objectness filter may keep in a frame."""
     if not m.anchor_cap_by_area:
@@ -518,6 +530,8 @@ MODEL_RULES = {
     "refine_fc_layers": _integer(1),  # the heads sit on the trunk's last layer
     "refine_pos_iou": _IOU,
     "refine_neg_iou": _IOU,
+    "refine_pos_iou_small": _between(0, 1, note=" (0: model.refine_pos_iou)"),
+    "refine_neg_iou_small": _between(0, 1, note=" (0: model.refine_neg_iou)"),
     "refine_batch": _integer(1),
     "refine_pos_fraction": _FRACTION,
     "add_gt_proposals": _FLAG,
@@ -600,6 +614,10 @@ def validate(cfg: Config) -> None:
         pos, neg = getattr(m, f"{stage}_pos_iou"), getattr(m, f"{stage}_neg_iou")
         if neg > pos:  # a box between the two would be a positive and a negative at once
             raise TLNetError(f"model.{stage}_neg_iou must be <= model.{stage}_pos_iou, got {neg} > {pos}")
+    pos, neg = refine_iou_small(m)
+    if neg > pos:
+        raise TLNetError(f"model.refine_neg_iou_small must be <= model.refine_pos_iou_small (0: the value of "
+                         f"refine_neg_iou / refine_pos_iou), got {neg} > {pos}")
     if len(m.anchor_size) != 3 * len(m.classes):
         raise TLNetError(f"model.anchor_size must hold 3 numbers (h, w, l) for each of the {len(m.classes)} "
                          f"classes {','.join(m.classes)}, got {len(m.anchor_size)}")

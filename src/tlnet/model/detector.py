@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from torchvision.ops import roi_align
 
-from ..config import ModelConfig, class_anchor_cap, class_sizes, class_stride
+from ..config import SMALL_CLASSES, ModelConfig, class_anchor_cap, class_sizes, class_stride, refine_iou_small
 from ..geometry import project_box3d_to_2d_torch, slide_along_ray, wrap_angle
 from . import precision as amp
 from .alignment import align_depth, surface_fractions
@@ -367,7 +367,7 @@ class TLNet(nn.Module):
         # ---- refinement: proposals from every anchor (no gradient flows into them)
         props = self.training_proposals(anchors, anchor_labels, rois, rpn_map, inp)
         with self._part("refinement targets"):
-            props, pos, neg, best = self.match_refine(props, gt, rng)
+            props, pos, neg, best = self.match_refine(props, gt, rng, gt_labels)
             pos_idx, neg_idx = sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # ground truths slid along the left ray (depth errors the left image alone barely
@@ -429,10 +429,13 @@ class TLNet(nn.Module):
         return match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
                      box_labels=anchor_labels, gt_labels=gt_labels)
 
-    def match_refine(self, props: np.ndarray, gt: np.ndarray, rng: np.random.Generator) -> tuple:
+    def match_refine(self, props: np.ndarray, gt: np.ndarray, rng: np.random.Generator,
+                     gt_labels: np.ndarray | None = None) -> tuple:
         """The refinement's training boxes and targets: the (K, 7) RPN proposals, then the (G, 7)
         ground truths (``add_gt_proposals``), then their ``refine_gt_copies``, matched to the
-        ground truth of any class (the refinement tells which it is).
+        ground truth of any class (the refinement tells which it is). A box whose best ground
+        truth is a Pedestrian or Cyclist (``gt_labels`` (G,) class indices; None: all the first
+        class) is judged by the small classes' thresholds (:func:`refine_iou_small`).
 
         Returns (boxes (N, 7), pos (N,), neg (N,), best (N,)), as :func:`match`."""
         cfg = self.cfg
@@ -440,7 +443,13 @@ class TLNet(nn.Module):
             props = np.concatenate([props, gt], axis=0)
         if cfg.refine_gt_copies and len(gt):
             props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
-        return (props, *match(props, gt, cfg.refine_pos_iou, cfg.refine_neg_iou))
+        pos_iou, neg_iou = cfg.refine_pos_iou, cfg.refine_neg_iou
+        if refine_iou_small(cfg) != (pos_iou, neg_iou):
+            labels = np.zeros(len(gt), np.int64) if gt_labels is None else np.asarray(gt_labels, np.int64)
+            small = np.array([cfg.classes[k] in SMALL_CLASSES for k in labels], bool)
+            pos_small, neg_small = refine_iou_small(cfg)
+            pos_iou, neg_iou = np.where(small, pos_small, pos_iou), np.where(small, neg_small, neg_iou)
+        return (props, *match(props, gt, pos_iou, neg_iou))
 
     def sample_rpn(self, pos: np.ndarray, neg: np.ndarray, anchor_labels: np.ndarray, rng) -> tuple:
         """The RPN's training mini-batch among (A,) anchors: (positive indices, negative

@@ -13,12 +13,14 @@ import numpy as np
 from .anchors import iou_bev_axis_aligned, to_axis_aligned
 
 
-def match(boxes: np.ndarray, gt: np.ndarray, pos_iou: float, neg_iou: float, keep_best: bool = False,
+def match(boxes: np.ndarray, gt: np.ndarray, pos_iou, neg_iou, keep_best: bool = False,
           box_labels=None, gt_labels=None) -> tuple:
     """Assign (N, 7) boxes to (G, 7) ground truths by axis-aligned BEV IoU.
 
     Returns (pos (N,) bool, neg (N,) bool, best (N,) index of each box's best ground truth).
     pos: IoU >= pos_iou; neg: IoU < neg_iou and not positive; boxes in between are neither.
+    ``pos_iou`` and ``neg_iou`` are numbers, or (G,) arrays: each box is then judged by the
+    thresholds of its best ground truth (the refinement's small classes).
     ``keep_best`` (the RPN): each ground truth's best-overlapping box is positive too, so
     far or off-grid objects still train. Without ground truth every box is negative.
     ``box_labels`` (N,) and ``gt_labels`` (G,) class indices (the RPN's anchors): a box only
@@ -33,6 +35,9 @@ def match(boxes: np.ndarray, gt: np.ndarray, pos_iou: float, neg_iou: float, kee
         iou = np.where(np.asarray(box_labels)[:, None] == np.asarray(gt_labels)[None, :], iou, 0.0)
     best = iou.argmax(axis=1)
     max_iou = iou[np.arange(n), best]
+    pos_iou, neg_iou = (np.asarray(t, np.float64) for t in (pos_iou, neg_iou))
+    if pos_iou.ndim or neg_iou.ndim:
+        pos_iou, neg_iou = (np.broadcast_to(t, (len(gt),))[best] for t in (pos_iou, neg_iou))
     pos = max_iou >= pos_iou
     if keep_best:
         top = iou.argmax(axis=0)
