@@ -103,9 +103,10 @@ class ModelConfig:
     refine_neg_iou: float = 0.5
     # beyond the paper (training): the thresholds for proposals whose best ground truth is a
     # Pedestrian or Cyclist; 0: refine_pos_iou / refine_neg_iou. A 0.6 m wide box 0.15 m
-    # off across is already below IoU 0.6, so the RPN leaves such an object almost no
-    # positives, and its near misses (IoU 0.3-0.5), crops that show the whole object, train
-    # as background
+    # off across is already below IoU 0.6, so the RPN leaves such an object few positives,
+    # and its near misses (IoU 0.3-0.5), crops that show the whole object, train as
+    # background. Off by default: at 0.45 / 0.3 a pedestrian got twice the positives, but
+    # no class's AP moved (one seed, docs/results.md)
     refine_pos_iou_small: float = 0.0
     refine_neg_iou_small: float = 0.0
     refine_batch: int = 1024

@@ -444,10 +444,10 @@ class TLNet(nn.Module):
         if cfg.refine_gt_copies and len(gt):
             props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
         pos_iou, neg_iou = cfg.refine_pos_iou, cfg.refine_neg_iou
-        if refine_iou_small(cfg) != (pos_iou, neg_iou):
+        pos_small, neg_small = refine_iou_small(cfg)
+        if (pos_small, neg_small) != (pos_iou, neg_iou):
             labels = np.zeros(len(gt), np.int64) if gt_labels is None else np.asarray(gt_labels, np.int64)
             small = np.array([cfg.classes[k] in SMALL_CLASSES for k in labels], bool)
-            pos_small, neg_small = refine_iou_small(cfg)
             pos_iou, neg_iou = np.where(small, pos_small, pos_iou), np.where(small, neg_small, neg_iou)
         return (props, *match(props, gt, pos_iou, neg_iou))
 
