@@ -32,8 +32,8 @@ from tlnet import provenance
 from tlnet.config import apply_override, refine_iou_small, validate
 from tlnet.data.dataset import KittiDataset
 from tlnet.inference import load_model
-from tlnet.model.detector import make_input
 from tlnet.model.anchors import iou_bev_axis_aligned, to_axis_aligned
+from tlnet.model.detector import make_input
 from tlnet.model.matching import sample
 
 COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
@@ -55,8 +55,8 @@ def refine_counts(model, inp, anchors, labels, feat, rng) -> np.ndarray:
         near = neg & (iou[np.arange(len(boxes)), best] >= NEAR_MISS_IOU)
     from_rpn = np.arange(len(boxes)) < len(props)
     return np.array([[(inp.gt_labels == k).sum(), (pos & from_rpn & (cls == k)).sum(),
-                      (pos & ~from_rpn & (cls == k)).sum(), (cls[p] == k).sum(), (near & (cls == k)).sum(), len(q)]
-                     for k in range(len(m.classes))])
+                      (pos & ~from_rpn & (cls == k)).sum(), (cls[p] == k).sum(), (near & (cls == k)).sum(),
+                      len(q)] for k in range(len(m.classes))])
 
 
 def main() -> None:
@@ -100,8 +100,8 @@ def main() -> None:
               f"{m.rpn_pos_fraction}, rpn_sample_per_class {m.rpn_sample_per_class}; per frame:")
     else:
         print(f"{args.checkpoint}: {n} frames of {args.split}, refinement: refine_batch {m.refine_batch}, "
-              f"refine_pos_iou {m.refine_pos_iou}, small classes' (pos, neg) {refine_iou_small(m)}, add_gt_proposals {m.add_gt_proposals}, refine_gt_copies "
-              f"{m.refine_gt_copies}; per frame:")
+              f"refine_pos_iou {m.refine_pos_iou}, small classes' (pos, neg) {refine_iou_small(m)}, "
+              f"add_gt_proposals {m.add_gt_proposals}, refine_gt_copies {m.refine_gt_copies}; per frame:")
     print("| class | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for k, c in enumerate(m.classes):
