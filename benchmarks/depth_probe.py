@@ -86,7 +86,8 @@ def main() -> None:
                 # one RoIAlign per stage: the same crops feed the head and, in stereo, s_i
                 refine_crops = model.roi_crops(feat, boxes, inp, "refine")
                 rpn_crops = model.roi_crops(rpn_map, boxes, inp, "rpn")
-                cls, box, ori = model.run_head(model.refine, model.fuse_crops(*refine_crops, "refine"))
+                cls, box, ori = model.run_refine(model.fuse_crops(*refine_crops, "refine"),
+                                                 model.refine_geometry(boxes, inp))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
                 logits, _ = model.run_head(model.rpn, model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()

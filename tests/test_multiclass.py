@@ -467,3 +467,73 @@ def test_a_single_other_class_starts_from_its_kitti_size():
     assert make_config("cpu", ["model.classes=Pedestrian"]).model.anchor_size == KITTI_MEAN_SIZES["Pedestrian"]
     assert make_config("cpu", ["model.classes=Pedestrian", "model.anchor_size=1.7,0.6,0.8"]).model.anchor_size == \
         (1.7, 0.6, 0.8)
+
+
+def test_box_geometry_by_hand():
+    """model.refine_geometry's inputs: log sizes, log(z / 20), log(RoI size / 64 px)."""
+    from tlnet.model.heads import box_geometry
+
+    boxes = torch.tensor([[1.0, 1.6, 20.0, 1.5, 1.6, 3.9, 0.3],
+                          [0.0, 1.6, 0.1, 1.76, 0.6, 1.76, 0.0],  # behind 0.5 m: depth clamped
+                          [0.0, 1.6, 40.0, 0.0, 0.6, 0.84, 0.0]], dtype=torch.float64)  # h clamped at 1 cm
+    rois = torch.tensor([[0, 10.0, 20.0, 74.0, 84.0],  # 64 x 64 px
+                         [0, 100.0, 50.0, 132.0, 178.0],  # 32 x 128
+                         [0, 30.0, 30.0, 29.0, 30.0]])  # degenerate: clamped at 1 px
+    g = box_geometry(boxes, rois).numpy()
+    expected = [[math.log(1.5), math.log(1.6), math.log(3.9), 0.0, 0.0, 0.0],
+                [math.log(1.76), math.log(0.6), math.log(1.76), math.log(0.5 / 20), math.log(0.5), math.log(2.0)],
+                [math.log(0.01), math.log(0.6), math.log(0.84), math.log(2.0), math.log(1 / 64), math.log(1 / 64)]]
+    np.testing.assert_allclose(g, expected, atol=1e-6)
+    assert g.dtype == np.float32
+
+
+def test_the_refinement_reads_the_boxes_geometry_when_asked(scene):
+    """With model.refine_geometry the head has 6 more inputs and its scores change with a box's
+    size where its crops do not; without it the head is the paper's."""
+    from tlnet.model.heads import GEOMETRY_FEATURES
+
+    frame = KittiDataset(scene, "train", stereo=True)[0]
+    sizes = {}
+    for flag in ("false", "true"):
+        cfg = make_config("tiny", [THREE, f"model.refine_geometry={flag}"], mode="stereo").model
+        torch.manual_seed(0)
+        model = TLNet(cfg).eval()
+        sizes[flag] = model.refine.trunk[0].in_features
+        inp = make_input(frame, cfg)
+        with torch.no_grad():
+            _, feat, _ = model.features(inp)
+            x, geo = model.refine_features(feat, inp.gt_boxes, inp)
+            assert (geo is None) == (flag == "false")
+            if geo is None:
+                with pytest.raises(ValueError, match="geometry"):
+                    TLNet(make_config("tiny", [THREE, "model.refine_geometry=true"], mode="stereo").model
+                          ).eval().refine(x)
+                continue
+            np.testing.assert_allclose(geo[:, 2].numpy(), np.log(inp.gt_boxes[:, 5]), atol=1e-6)  # log l
+            cls, box, ori = model.run_refine(x, geo)
+            longer = geo.clone()
+            longer[:, 2] += math.log(2.0)  # the same crops, a box twice as long
+            cls2, _, _ = model.run_refine(x, longer)
+        assert cls.shape == (4, 4) and box.shape == (4, 18) and ori.shape == (4, 6)
+        assert (cls2 - cls).abs().max() > 1e-4
+    assert sizes["true"] == sizes["false"] + GEOMETRY_FEATURES
+
+
+def test_a_model_with_the_boxes_geometry_trains_and_detects(scene, tmp_path):
+    out = tmp_path / "run"
+    res = train(make_config("tiny", [THREE, "model.refine_geometry=true", "train.stage_iters=1,1,2,1"],
+                            mode="stereo"), scene, "train", out, progress=False)
+    assert np.isfinite(list(res["losses"].values())).all() and res["losses"]["refine_cls"] > 0
+    from tlnet.inference import load_model
+
+    model, cfg = load_model(out / "final.pt", "cpu", ["model.score_threshold=0.0", "model.refine_iterate=box"])
+    assert cfg.model.refine_geometry
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
+    d = model.predict(inp)
+    assert len(d["boxes"]) and np.isfinite(d["boxes"]).all()
+    # the refinement's loss reaches the weights of the geometry's inputs
+    model.train()
+    losses = model.forward_train(inp, 3, np.random.default_rng(0))
+    sum(v for k, v in losses.items() if k.startswith("refine")).backward()
+    grad = model.refine.trunk[0].weight.grad
+    assert grad[:, -6:].abs().sum() > 0 and torch.isfinite(grad).all()

@@ -132,6 +132,12 @@ class ModelConfig:
     # (docs/results.md, issue 18). 0: none (the paper)
     refine_gt_copies: int = 0
     refine_gt_shift: float = 0.15
+    # beyond the paper: the refinement's FC layers also read each box's geometry (log of its
+    # h, w, l and depth, and of its left RoI's width and height in input pixels;
+    # tlnet.model.heads.box_geometry). RoIAlign resamples every RoI to the same square, so
+    # the crops alone do not say how large or how long the box is: the size that tells a
+    # cyclist (1.76 m long) from a pedestrian (0.84 m). Off: crops only (the paper)
+    refine_geometry: bool = False
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
     # beyond the paper: box voting. Each box the final NMS keeps becomes the score-weighted
@@ -541,6 +547,7 @@ MODEL_RULES = {
     "refine_depth_jitter": _non_negative(),
     "refine_gt_copies": _integer(0, " (0: none)"),
     "refine_gt_shift": _between(0, 1),
+    "refine_geometry": _FLAG,
     "orientation": _one_of("local", "global"),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),

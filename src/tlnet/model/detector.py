@@ -43,7 +43,7 @@ from .anchors import (anchor_grid, centre_cells, decode_refine, encode_refine, e
                       objectness_targets, to_axis_aligned)
 from .backbone import VGGPyramid
 from .coherence import fuse, fused_channels
-from .heads import RefineHead, RPNHead
+from .heads import GEOMETRY_FEATURES, RefineHead, RPNHead, box_geometry
 from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
@@ -71,7 +71,8 @@ class TLNet(nn.Module):
         self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout,
                            len(cfg.classes) if cfg.rpn_class_outputs else 1)
         self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
-                                 cfg.refine_fc_layers, cfg.dropout)
+                                 cfg.refine_fc_layers, cfg.dropout,
+                                 GEOMETRY_FEATURES if cfg.refine_geometry else 0)
         for m in (self.objectness, self.bottleneck[0]):
             nn.init.xavier_uniform_(m.weight)
             nn.init.zeros_(m.bias)
@@ -99,11 +100,32 @@ class TLNet(nn.Module):
     def _amp(self):
         return amp.autocast(self.precision, self.device)
 
-    def run_head(self, head, x: torch.Tensor) -> tuple:
+    def run_head(self, head, *inputs: torch.Tensor) -> tuple:
         """A head's outputs as float32, the head itself run in the model's precision."""
         with self._amp():
-            out = head(x)
+            out = head(*inputs)
         return tuple(o.float() for o in out)
+
+    def refine_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput) -> tuple:
+        """The refinement's inputs for (N, 7) boxes: (the fused crops of :meth:`roi_features`,
+        their (N, 6) :func:`box_geometry` under ``refine_geometry``, else None)."""
+        rois = self.project_rois(boxes, inp)
+        return self.roi_features(fmap, boxes, inp, "refine", rois), self.refine_geometry(boxes, inp, rois)
+
+    def refine_geometry(self, boxes: np.ndarray, inp: FrameInput, rois=None):
+        """(N, 6) :func:`box_geometry` of (N, 7) boxes under ``refine_geometry`` (``rois``: their
+        :meth:`project_rois`, computed when not given), else None."""
+        if not self.cfg.refine_geometry:
+            return None
+        if rois is None:
+            rois = self.project_rois(boxes, inp)
+        b = torch.as_tensor(np.asarray(boxes, dtype=np.float64).reshape(-1, 7), device=rois.device)
+        return box_geometry(b, rois[0])
+
+    def run_refine(self, x: torch.Tensor, geometry=None) -> tuple:
+        """The refinement head on :meth:`refine_features`' output: ((N, C + 1) class logits,
+        (N, 6C) box deltas, (N, 2C) orientation vectors), float32."""
+        return self.run_head(self.refine, x) if geometry is None else self.run_head(self.refine, x, geometry)
 
     def run_rpn(self, x: torch.Tensor, labels: np.ndarray) -> tuple:
         """The RPN head on (A, ...) RoI features of anchors of classes (A,): ((A, 2) logits,
@@ -380,9 +402,9 @@ class TLNet(nn.Module):
             losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
             return losses
         with self._part("refinement RoIAlign + fusion"):
-            x = self.roi_features(ref_map, np.concatenate([props[sel], jitter], axis=0), inp, "refine")
+            x = self.refine_features(ref_map, np.concatenate([props[sel], jitter], axis=0), inp)
         with self._part("refinement head + loss"):
-            cls, box, ori = self.run_head(self.refine, x)
+            cls, box, ori = self.run_refine(*x)
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             # label k + 1 = cfg.classes[k]; 0 background
             labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
@@ -523,7 +545,7 @@ class TLNet(nn.Module):
         :func:`refined_boxes`), each scored by the second pass for its own class (and, for
         "box", moved by that pass's deltas); then :func:`select`."""
         boxes, _, labels = refined
-        cls, box, ori = self.run_head(self.refine, self.roi_features(ref_map, boxes, inp, "refine"))
+        cls, box, ori = self.run_refine(*self.refine_features(ref_map, boxes, inp))
         scores = torch.softmax(cls, 1).cpu().numpy().astype(np.float64)[np.arange(len(labels)), 1 + labels]
         if self.cfg.refine_iterate == "box":
             deltas = torch.cat([class_rows(box, labels, 6), class_rows(ori, labels, 2)], 1).double().cpu().numpy()
@@ -549,9 +571,9 @@ class TLNet(nn.Module):
         if len(props) == 0:
             return empty
         with self._part("refinement RoIAlign (+ fusion)"):
-            x = self.roi_features(ref_map, props, inp, "refine")
+            x = self.refine_features(ref_map, props, inp)
         with self._part("refinement head + decoding + NMS"):
-            cls, box, ori = self.run_head(self.refine, x)
+            cls, box, ori = self.run_refine(*x)
             refined = refined_boxes(props, cls, box, ori, cfg)
             if cfg.refine_iterate == "off":
                 boxes, scores, labels = select(*refined, cfg)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import torch
 from torch import nn
+
+GEOMETRY_FEATURES = 6  # the width of box_geometry's rows
 
 
 def _mlp(cin, width, layers, dropout):
@@ -31,14 +34,33 @@ class RPNHead(nn.Module):
         return self.cls(x), self.reg(x)
 
 
+def box_geometry(boxes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
+    """(N, GEOMETRY_FEATURES) float32: what a square RoI crop no longer shows of a box.
+
+    boxes: (N, 7) KITTI boxes (x, y, z, h, w, l, ry), metres (:mod:`tlnet.geometry.boxes`);
+    rois: (N, 5) their left-view RoIs (batch index, x1, y1, x2, y2) in input pixels.
+    Columns: log h, log w, log l (metres), log(z / 20 m), log(RoI width / 64 px),
+    log(RoI height / 64 px): near 0 for a car at 20 m in the ``cpu`` preset's input, and each
+    unchanged by the horizontal-flip augmentation. Sizes below 1 cm or 1 px, and depths below
+    0.5 m, are clamped, so degenerate boxes give finite values.
+    """
+    b = boxes.double()
+    wh = (rois[:, 3:5] - rois[:, 1:3]).double()
+    cols = [b[:, 3:6].clamp(min=0.01).log(), (b[:, 2:3].clamp(min=0.5) / 20.0).log(),
+            (wh.clamp(min=1.0) / 64.0).log()]
+    return torch.cat(cols, dim=1).float()
+
+
 class RefineHead(nn.Module):
     """Class logits (background + C classes), box offsets (dC, dS: 6 per class) and
-    orientation vector (2 per class)."""
+    orientation vector (2 per class). ``extra`` more inputs (:func:`box_geometry`) join the
+    flattened crops when given to :meth:`forward`."""
 
     def __init__(self, in_features: int, num_classes: int = 1, width: int = 2048, layers: int = 3,
-                 dropout: float = 0.5):
+                 dropout: float = 0.5, extra: int = 0):
         super().__init__()
-        self.trunk = _mlp(in_features, width, layers, dropout)
+        self.extra = extra
+        self.trunk = _mlp(in_features + extra, width, layers, dropout)
         self.cls = nn.Linear(width, num_classes + 1)
         # per class: (dC, dS) and the orientation vector of each class (one block of 6 and 2
         # values per class; one class keeps the single-class layout)
@@ -46,8 +68,14 @@ class RefineHead(nn.Module):
         self.ori = nn.Linear(width, 2 * num_classes)
         _init(self)
 
-    def forward(self, x):
-        h = self.trunk(x.flatten(1))
+    def forward(self, x, extra=None):
+        x = x.flatten(1)
+        if self.extra:
+            if extra is None:
+                raise ValueError(f"this refinement head reads {self.extra} geometry inputs per box "
+                                 "(model.refine_geometry): pass them")
+            x = torch.cat([x, extra.to(x.dtype)], dim=1)
+        h = self.trunk(x)
         return self.cls(h), self.box(h), self.ori(h)
 
 
