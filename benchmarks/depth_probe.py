@@ -84,10 +84,12 @@ def main() -> None:
             for k, dz in enumerate(shifts):
                 boxes = slide(gt, frame.P2, dz)
                 # one RoIAlign per stage: the same crops feed the head and, in stereo, s_i
-                refine_crops = model.roi_crops(feat, boxes, inp, "refine")
-                rpn_crops = model.roi_crops(rpn_map, boxes, inp, "rpn")
+                rois = model.project_rois(boxes, inp)
+                refine_crops = model.roi_crops(feat, boxes, inp, "refine", rois)
+                rpn_crops = model.roi_crops(rpn_map, boxes, inp, "rpn", rois)
+                # under model.refine_geometry the head also reads the slid box's depth and RoI size
                 cls, box, ori = model.run_refine(model.fuse_crops(*refine_crops, "refine"),
-                                                 model.refine_geometry(boxes, inp))
+                                                 model.geometry_inputs(boxes, inp, rois))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
                 logits, _ = model.run_head(model.rpn, model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()

@@ -505,18 +505,36 @@ def test_the_refinement_reads_the_boxes_geometry_when_asked(scene):
             x, geo = model.refine_features(feat, inp.gt_boxes, inp)
             assert (geo is None) == (flag == "false")
             if geo is None:
-                with pytest.raises(ValueError, match="geometry"):
+                with pytest.raises(ValueError, match="reads 6 geometry inputs per box .*got 0"):
                     TLNet(make_config("tiny", [THREE, "model.refine_geometry=true"], mode="stereo").model
                           ).eval().refine(x)
                 continue
-            np.testing.assert_allclose(geo[:, 2].numpy(), np.log(inp.gt_boxes[:, 5]), atol=1e-6)  # log l
+            # each column from the box and from its left-view RoI
+            left = model.project_rois(inp.gt_boxes, inp)[0].numpy()
+            np.testing.assert_allclose(geo.numpy(), np.column_stack([
+                np.log(inp.gt_boxes[:, 3:6]), np.log(inp.gt_boxes[:, 2] / 20),
+                np.log((left[:, 3] - left[:, 1]) / 64), np.log((left[:, 4] - left[:, 2]) / 64)]), atol=1e-5)
             cls, box, ori = model.run_refine(x, geo)
             longer = geo.clone()
             longer[:, 2] += math.log(2.0)  # the same crops, a box twice as long
             cls2, _, _ = model.run_refine(x, longer)
+            # the geometry enters through the first layer's last 6 columns only
+            model.refine.trunk[0].weight[:, -GEOMETRY_FEATURES:] = 0
+            cls3, _, _ = model.run_refine(x, geo)
+            cls4, _, _ = model.run_refine(x, longer)
+            with pytest.raises(ValueError, match="got 5"):
+                model.run_refine(x, geo[:, :5])
         assert cls.shape == (4, 4) and box.shape == (4, 18) and ori.shape == (4, 6)
         assert (cls2 - cls).abs().max() > 1e-4
+        torch.testing.assert_close(cls3, cls4, rtol=0, atol=0)
     assert sizes["true"] == sizes["false"] + GEOMETRY_FEATURES
+    # a head without the option refuses geometry rather than dropping it
+    with pytest.raises(ValueError, match="reads 0 geometry inputs"):
+        TLNet(make_config("tiny", [THREE], mode="stereo").model).refine(x, geo)
+    # an older checkpoint (no such key) has the crops-only head
+    d = make_config("cpu", [THREE]).to_dict()
+    del d["model"]["refine_geometry"]
+    assert config_from_dict(d).model.refine_geometry is False
 
 
 def test_a_model_with_the_boxes_geometry_trains_and_detects(scene, tmp_path):

@@ -641,7 +641,7 @@ def validate(cfg: Config) -> None:
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
                            "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0,
                            "anchor_cap_by_area": False, "rpn_sample_per_class": False,
-                           "rpn_class_outputs": False},
+                           "rpn_class_outputs": False, "refine_geometry": False},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones

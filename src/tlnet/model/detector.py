@@ -106,13 +106,13 @@ class TLNet(nn.Module):
             out = head(*inputs)
         return tuple(o.float() for o in out)
 
-    def refine_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput) -> tuple:
+    def refine_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, first: int = 0) -> tuple:
         """The refinement's inputs for (N, 7) boxes: (the fused crops of :meth:`roi_features`,
         their (N, 6) :func:`box_geometry` under ``refine_geometry``, else None)."""
-        rois = self.project_rois(boxes, inp)
-        return self.roi_features(fmap, boxes, inp, "refine", rois), self.refine_geometry(boxes, inp, rois)
+        rois = self.project_rois(boxes, inp, first)
+        return self.roi_features(fmap, boxes, inp, "refine", rois), self.geometry_inputs(boxes, inp, rois)
 
-    def refine_geometry(self, boxes: np.ndarray, inp: FrameInput, rois=None):
+    def geometry_inputs(self, boxes: np.ndarray, inp: FrameInput, rois=None):
         """(N, 6) :func:`box_geometry` of (N, 7) boxes under ``refine_geometry`` (``rois``: their
         :meth:`project_rois`, computed when not given), else None."""
         if not self.cfg.refine_geometry:
@@ -402,9 +402,9 @@ class TLNet(nn.Module):
             losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
             return losses
         with self._part("refinement RoIAlign + fusion"):
-            x = self.refine_features(ref_map, np.concatenate([props[sel], jitter], axis=0), inp)
+            x, geo = self.refine_features(ref_map, np.concatenate([props[sel], jitter], axis=0), inp)
         with self._part("refinement head + loss"):
-            cls, box, ori = self.run_refine(*x)
+            cls, box, ori = self.run_refine(x, geo)
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             # label k + 1 = cfg.classes[k]; 0 background
             labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
@@ -571,9 +571,9 @@ class TLNet(nn.Module):
         if len(props) == 0:
             return empty
         with self._part("refinement RoIAlign (+ fusion)"):
-            x = self.refine_features(ref_map, props, inp)
+            x, geo = self.refine_features(ref_map, props, inp)
         with self._part("refinement head + decoding + NMS"):
-            cls, box, ori = self.run_refine(*x)
+            cls, box, ori = self.run_refine(x, geo)
             refined = refined_boxes(props, cls, box, ori, cfg)
             if cfg.refine_iterate == "off":
                 boxes, scores, labels = select(*refined, cfg)

@@ -40,9 +40,11 @@ def box_geometry(boxes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
     boxes: (N, 7) KITTI boxes (x, y, z, h, w, l, ry), metres (:mod:`tlnet.geometry.boxes`);
     rois: (N, 5) their left-view RoIs (batch index, x1, y1, x2, y2) in input pixels.
     Columns: log h, log w, log l (metres), log(z / 20 m), log(RoI width / 64 px),
-    log(RoI height / 64 px): near 0 for a car at 20 m in the ``cpu`` preset's input, and each
-    unchanged by the horizontal-flip augmentation. Sizes below 1 cm or 1 px, and depths below
-    0.5 m, are clamped, so degenerate boxes give finite values.
+    log(RoI height / 64 px). For a car at 20 m in the ``cpu`` preset's input they are about
+    0.41, 0.47, 1.36, 0, 0.43, -0.50: one scale for all, like the crops' activations. The
+    horizontal-flip augmentation leaves them unchanged in mono; in stereo its left view is the
+    mirrored right camera, whose RoI is a few per cent wider or narrower. Sizes below 1 cm or
+    1 px, and depths below 0.5 m, are clamped, so degenerate boxes give finite values.
     """
     b = boxes.double()
     wh = (rois[:, 3:5] - rois[:, 1:3]).double()
@@ -70,11 +72,12 @@ class RefineHead(nn.Module):
 
     def forward(self, x, extra=None):
         x = x.flatten(1)
+        given = 0 if extra is None else extra.shape[1]
+        if given != self.extra:
+            raise ValueError(f"this refinement head reads {self.extra} geometry inputs per box "
+                             f"(model.refine_geometry), got {given}")
         if self.extra:
-            if extra is None:
-                raise ValueError(f"this refinement head reads {self.extra} geometry inputs per box "
-                                 "(model.refine_geometry): pass them")
-            x = torch.cat([x, extra.to(x.dtype)], dim=1)
+            x = torch.cat([x, extra.to(x)], dim=1)  # the crops first, the geometry last
         h = self.trunk(x)
         return self.cls(h), self.box(h), self.ori(h)
 
