@@ -125,7 +125,7 @@ class TLNet(nn.Module):
     def run_refine(self, x: torch.Tensor, geometry=None) -> tuple:
         """The refinement head on :meth:`refine_features`' output: ((N, C + 1) class logits,
         (N, 6C) box deltas, (N, 2C) orientation vectors), float32."""
-        return self.run_head(self.refine, x) if geometry is None else self.run_head(self.refine, x, geometry)
+        return self.run_head(self.refine, x, geometry)  # the head checks geometry against its build
 
     def run_rpn(self, x: torch.Tensor, labels: np.ndarray) -> tuple:
         """The RPN head on (A, ...) RoI features of anchors of classes (A,): ((A, 2) logits,
