@@ -19,7 +19,8 @@ from tlnet.errors import TLNetError
 from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 from tlnet.inference import predict_frame
 from tlnet.model.detector import TLNet, make_input
-from tlnet.model.matching import match, sample, sample_per_class
+from tlnet.model.anchors import iou_bev_axis_aligned, to_axis_aligned
+from tlnet.model.matching import centre_match, match, sample, sample_per_class
 from tlnet.model.postprocess import class_rows, detections
 from tlnet.training import train
 
@@ -167,6 +168,65 @@ def test_match_takes_a_threshold_per_ground_truth():
     assert best.tolist() == [0, 1] and pos.tolist() == [False, True] and neg.tolist() == [True, False]
     # numbers and arrays mix; the same numbers for both give the scalar rule's result
     assert match(boxes, gt, np.array([0.6, 0.6]), 0.5)[1].tolist() == match(boxes, gt, 0.6, 0.5)[1].tolist()
+
+
+def test_centre_match_makes_boxes_centred_on_an_eligible_truth_its_positives():
+    # ground truths: 0 a car at x=0 (not eligible), 1 and 2 small objects at x=5 and x=5.5
+    gt = np.array([[0.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0], [5.0, 1.65, 20.0, 1.7, 0.6, 1.8, 0.0],
+                   [5.5, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0]])
+    eligible = np.array([False, True, True])
+    # boxes' BEV centres: on the car; 0.2 m in z from gt 1; 0.2 m in x from gt 2 (0.3 from gt 1:
+    # the nearest wins); 0.4 m from gt 1 (beyond the radius); already a positive of the car
+    # but 0.1 m from gt 1 (an IoU match is kept)
+    boxes = np.array([[0.0, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0], [5.0, 1.65, 20.2, 1.7, 0.6, 0.8, 1.57],
+                      [5.3, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0], [5.0, 1.65, 19.6, 1.7, 0.6, 0.8, 0.0],
+                      [5.0, 1.65, 20.1, 1.5, 1.6, 3.9, 0.0]])
+    pos = np.array([False, False, False, False, True])
+    neg = np.array([True, True, True, True, False])
+    best = np.array([0, 1, 1, 1, 0])
+    p, n, b = centre_match(boxes, gt, 0.25, eligible, pos, neg, best)
+    assert p.tolist() == [False, True, True, False, True]
+    assert n.tolist() == [True, False, False, True, False]
+    assert b.tolist() == [0, 1, 2, 1, 0]
+    # the inputs are not changed; radius 0 or nothing eligible gives them back
+    assert pos.tolist() == [False, False, False, False, True] and best.tolist() == [0, 1, 1, 1, 0]
+    for radius, elig in ((0.0, eligible), (0.25, np.zeros(3, bool))):
+        p0, n0, b0 = centre_match(boxes, gt, radius, elig, pos, neg, best)
+        assert p0.tolist() == pos.tolist() and n0.tolist() == neg.tolist() and b0.tolist() == best.tolist()
+
+
+def test_refine_centre_radius_turns_wrong_shaped_boxes_on_a_cyclist_into_its_positives():
+    # a cyclist 1.76 m long along x, 0.6 m wide, and a car far away. By hand (axis-aligned BEV IoU):
+    #   the cyclist's box turned 90 degrees in place: 0.6 * 0.6 / (2 * 1.056 - 0.36) = 0.2055
+    #   a pedestrian-sized box (0.84 x 0.66) 0.35 m off in z: x overlap 0.84, z overlap
+    #   0.3 - (0.35 - 0.33) = 0.28; 0.2352 / (1.056 + 0.5544 - 0.2352) = 0.1710
+    #   the car's box turned 90 degrees in place: 1.6 * 1.6 / (2 * 6.24 - 2.56) = 0.2581
+    cyc = np.array([-5.0, 1.65, 12.0, 1.74, 0.6, 1.76, 0.0])
+    car = np.array([6.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0])
+    gt, labels = np.stack([car, cyc]), np.array([0, 2])
+    props = np.stack([cyc + [0, 0, 0, 0, 0, 0, math.pi / 2],
+                      np.array([-5.0, 1.65, 12.35, 1.76, 0.66, 0.84, 0.0]),
+                      car + [0, 0, 0, 0, 0, 0, math.pi / 2]])
+    iou = iou_bev_axis_aligned(to_axis_aligned(props), to_axis_aligned(gt))
+    assert np.round([iou[0, 1], iou[1, 1], iou[2, 0]], 4).tolist() == [0.2055, 0.171, 0.2581]
+    base = [THREE, "model.add_gt_proposals=false", "model.refine_gt_copies=0"]
+    rng = np.random.default_rng(0)
+    _, pos, neg, best = TLNet(make_config("tiny", base).model).match_refine(props, gt, rng, labels)
+    assert pos.tolist() == [False] * 3 and neg.tolist() == [True] * 3 and best.tolist() == [1, 1, 0]
+    # within 0.3 m: the turned box becomes the cyclist's positive; 0.35 m off and the car's stay
+    model = TLNet(make_config("tiny", base + ["model.refine_centre_radius=0.3"]).model)
+    _, pos, neg, best = model.match_refine(props, gt, rng, labels)
+    assert pos.tolist() == [True, False, False] and neg.tolist() == [False, True, True]
+    assert best.tolist() == [1, 1, 0]
+    # 0.4 m reaches the pedestrian-sized box too; a car is never matched by distance
+    model = TLNet(make_config("tiny", base + ["model.refine_centre_radius=0.4"]).model)
+    _, pos, _, _ = model.match_refine(props, gt, rng, labels)
+    assert pos.tolist() == [True, True, False]
+    car_only = TLNet(make_config("tiny", ["model.add_gt_proposals=false", "model.refine_centre_radius=5"]).model)
+    _, pos, neg, _ = car_only.match_refine(props[2:], car[None], rng)
+    assert pos.tolist() == [False] and neg.tolist() == [True]
+    with pytest.raises(TLNetError, match=r"model.refine_centre_radius must be a number >= 0 \(0: off\), got -0.1"):
+        make_config("tiny", ["model.refine_centre_radius=-0.1"])
 
 
 def _pools(counts):

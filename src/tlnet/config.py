@@ -109,6 +109,14 @@ class ModelConfig:
     # no class's AP moved (one seed, docs/results.md)
     refine_pos_iou_small: float = 0.0
     refine_neg_iou_small: float = 0.0
+    # beyond the paper (training): a refinement training box whose BEV centre lies within this
+    # many metres of a Pedestrian or Cyclist ground truth is a positive of that object, whatever
+    # its IoU (then the nearest such object's). The RPN's pedestrian-sized and cyclist-sized
+    # proposals sit on both kinds of person, and at an IoU threshold the wrong-sized or
+    # wrong-turned box centred on a cyclist (IoU 0.2-0.4) trains as background: more such boxes
+    # than the cyclist has positives, crops that show the same rider (docs/results.md, issue 18).
+    # The per-class box deltas then learn to bring the box to the object's size. 0: off (IoU only)
+    refine_centre_radius: float = 0.0
     refine_batch: int = 1024
     refine_pos_fraction: float = 0.5
     add_gt_proposals: bool = True  # training: ground truths join the proposals
@@ -539,6 +547,7 @@ MODEL_RULES = {
     "refine_neg_iou": _IOU,
     "refine_pos_iou_small": _between(0, 1, note=" (0: model.refine_pos_iou)"),
     "refine_neg_iou_small": _between(0, 1, note=" (0: model.refine_neg_iou)"),
+    "refine_centre_radius": _non_negative(" (0: off)"),
     "refine_batch": _integer(1),
     "refine_pos_fraction": _FRACTION,
     "add_gt_proposals": _FLAG,

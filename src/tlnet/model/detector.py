@@ -47,7 +47,7 @@ from .heads import GEOMETRY_FEATURES, RefineHead, RPNHead, box_geometry
 from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
-from .matching import match, sample, sample_per_class
+from .matching import centre_match, match, sample, sample_per_class
 from .postprocess import after_alignment, class_rows, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
@@ -457,7 +457,9 @@ class TLNet(nn.Module):
         ground truths (``add_gt_proposals``), then their ``refine_gt_copies``, matched to the
         ground truth of any class (the refinement tells which it is). A box whose best ground
         truth is a Pedestrian or Cyclist (``gt_labels`` (G,) class indices; None: all the first
-        class) is judged by the small classes' thresholds (:func:`refine_iou_small`).
+        class) is judged by the small classes' thresholds (:func:`refine_iou_small`), and with
+        ``refine_centre_radius`` a box centred on a Pedestrian or Cyclist is its positive
+        whatever its IoU (:func:`tlnet.model.matching.centre_match`).
 
         Returns (boxes (N, 7), pos (N,), neg (N,), best (N,)), as :func:`match`."""
         cfg = self.cfg
@@ -465,13 +467,14 @@ class TLNet(nn.Module):
             props = np.concatenate([props, gt], axis=0)
         if cfg.refine_gt_copies and len(gt):
             props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
+        labels = np.zeros(len(gt), np.int64) if gt_labels is None else np.asarray(gt_labels, np.int64)
+        small = np.array([cfg.classes[k] in SMALL_CLASSES for k in labels], bool)
         pos_iou, neg_iou = cfg.refine_pos_iou, cfg.refine_neg_iou
         pos_small, neg_small = refine_iou_small(cfg)
         if (pos_small, neg_small) != (pos_iou, neg_iou):
-            labels = np.zeros(len(gt), np.int64) if gt_labels is None else np.asarray(gt_labels, np.int64)
-            small = np.array([cfg.classes[k] in SMALL_CLASSES for k in labels], bool)
             pos_iou, neg_iou = np.where(small, pos_small, pos_iou), np.where(small, neg_small, neg_iou)
-        return (props, *match(props, gt, pos_iou, neg_iou))
+        pos, neg, best = match(props, gt, pos_iou, neg_iou)
+        return (props, *centre_match(props, gt, cfg.refine_centre_radius, small, pos, neg, best))
 
     def sample_rpn(self, pos: np.ndarray, neg: np.ndarray, anchor_labels: np.ndarray, rng) -> tuple:
         """The RPN's training mini-batch among (A,) anchors: (positive indices, negative

@@ -46,6 +46,27 @@ def match(boxes: np.ndarray, gt: np.ndarray, pos_iou, neg_iou, keep_best: bool =
     return pos, neg, best
 
 
+def centre_match(boxes: np.ndarray, gt: np.ndarray, radius: float, eligible: np.ndarray, pos: np.ndarray,
+                 neg: np.ndarray, best: np.ndarray) -> tuple:
+    """Positives by distance as well as by IoU: each of the (N, 7) boxes that is not already a
+    positive and whose bird's-eye-view centre (x, z) lies within ``radius`` metres of an
+    ``eligible`` (G,) bool ground truth becomes a positive of the nearest such ground truth.
+
+    ``pos``, ``neg``, ``best``: :func:`match`'s result for the same boxes and ground truths;
+    returns new arrays (pos, neg, best), the inputs untouched. A box already positive keeps
+    its ground truth (an IoU match is the better evidence). ``radius`` 0 or no eligible
+    ground truth: the inputs unchanged (copied)."""
+    pos, neg, best = pos.copy(), neg.copy(), best.copy()
+    idx = np.flatnonzero(eligible)
+    if radius <= 0 or len(idx) == 0 or len(boxes) == 0:
+        return pos, neg, best
+    d = np.hypot(boxes[:, None, 0] - gt[None, idx, 0], boxes[:, None, 2] - gt[None, idx, 2])  # (N, G')
+    near = d.argmin(axis=1)
+    hit = (d[np.arange(len(boxes)), near] <= radius) & ~pos
+    pos[hit], neg[hit], best[hit] = True, False, idx[near[hit]]
+    return pos, neg, best
+
+
 def sample(pos: np.ndarray, neg: np.ndarray, batch: int, fraction: float, rng) -> tuple:
     """Balanced mini-batch: at most batch*fraction positives, negatives fill the rest.
     Returns (positive indices, negative indices), each sorted."""
