@@ -17,8 +17,10 @@ their ``refine_gt_copies``, matched to any class's ground truth. Per class (the 
 matched ground truth): positives among the proposals, positives among the truths and their
 copies, the positives of the mini-batch, and the near misses: negatives (of all the boxes,
 not only the mini-batch's) at IoU >= 0.25 with a ground truth of the class, crops that show
-most of the object but train as background. The mini-batch's negatives have no class and
-are counted once.
+most of the object but train as background; and the centred negatives: negatives whose
+bird's-eye-view centre lies within 0.3 m of an object of the class, whatever their IoU (a
+box of the wrong size or turned the wrong way on the object). The mini-batch's negatives
+have no class and are counted once.
 """
 
 from __future__ import annotations
@@ -38,8 +40,9 @@ from tlnet.model.matching import sample
 
 COLUMNS = ("objects", "anchors", "positives", "negatives", "batch positives", "batch negatives")
 REFINE_COLUMNS = ("objects", "positive proposals", "positive truths and copies", "batch positives",
-                  "near-miss negatives", "batch negatives (all classes)")
+                  "near-miss negatives", "centred negatives", "batch negatives (all classes)")
 NEAR_MISS_IOU = 0.25  # a negative this close to a ground truth shows most of the object
+CENTRED_RADIUS = 0.3  # metres: a negative whose BEV centre is this near an object's is centred on it
 
 
 def refine_counts(model, inp, anchors, labels, feat, rng) -> np.ndarray:
@@ -50,13 +53,19 @@ def refine_counts(model, inp, anchors, labels, feat, rng) -> np.ndarray:
     p, q = sample(pos, neg, m.refine_batch, m.refine_pos_fraction, rng)
     cls = inp.gt_labels[best] if len(inp.gt_boxes) else np.full(len(boxes), -1)
     near = np.zeros(len(boxes), bool)
+    centred = np.zeros((len(boxes), len(m.classes)), bool)
     if len(inp.gt_boxes) and len(boxes):
         iou = iou_bev_axis_aligned(to_axis_aligned(boxes), to_axis_aligned(inp.gt_boxes))
         near = neg & (iou[np.arange(len(boxes)), best] >= NEAR_MISS_IOU)
+        # (N, G) BEV centre distances: a negative counts once per class it is centred on
+        d = np.hypot(boxes[:, None, 0] - inp.gt_boxes[None, :, 0], boxes[:, None, 2] - inp.gt_boxes[None, :, 2])
+        for k in range(len(m.classes)):
+            mine = inp.gt_labels == k
+            centred[:, k] = neg & (d[:, mine] <= CENTRED_RADIUS).any(axis=1) if mine.any() else False
     from_rpn = np.arange(len(boxes)) < len(props)
     return np.array([[(inp.gt_labels == k).sum(), (pos & from_rpn & (cls == k)).sum(),
                       (pos & ~from_rpn & (cls == k)).sum(), (cls[p] == k).sum(), (near & (cls == k)).sum(),
-                      len(q)] for k in range(len(m.classes))])
+                      centred[:, k].sum(), len(q)] for k in range(len(m.classes))])
 
 
 def main() -> None:
@@ -101,7 +110,8 @@ def main() -> None:
     else:
         print(f"{args.checkpoint}: {n} frames of {args.split}, refinement: refine_batch {m.refine_batch}, "
               f"refine_pos_iou {m.refine_pos_iou}, small classes' (pos, neg) {refine_iou_small(m)}, "
-              f"add_gt_proposals {m.add_gt_proposals}, refine_gt_copies {m.refine_gt_copies}; per frame:")
+              f"add_gt_proposals {m.add_gt_proposals}, refine_gt_copies {m.refine_gt_copies}, "
+              f"refine_centre_radius {m.refine_centre_radius}; per frame:")
     print("| class | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for k, c in enumerate(m.classes):

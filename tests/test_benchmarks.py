@@ -197,11 +197,17 @@ def test_refinement_mix_counts_the_truths_and_their_copies(scene):
             _, feat, obj = model.features([inp])
             anchors, labels = model.select_anchors(torch.softmax(obj[0], 0)[1].numpy(), inp, with_classes=True)
             counts = mix.refine_counts(model, inp, anchors, labels, feat, np.random.default_rng(0))
-        objects, from_rpn, truths, batch_pos, near_miss, batch_neg = counts[0]
+            props = model.training_proposals(anchors, labels, model.project_rois(anchors, inp), model.rpn_map(feat), inp)
+        objects, from_rpn, truths, batch_pos, near_miss, centred, batch_neg = counts[0]
         assert objects == 2 and truths == 2 * per_car
         assert batch_pos == min(from_rpn + truths, cfg.model.refine_batch * cfg.model.refine_pos_fraction)
         assert 0 < batch_neg <= cfg.model.refine_batch - batch_pos
         assert 0 <= near_miss <= from_rpn + truths + len(anchors)
+        # centred negatives: the negatives (the copies, unshifted, are all positives) whose
+        # BEV centre is within 0.3 m of either car
+        boxes, _, neg, _ = model.match_refine(props, inp.gt_boxes, np.random.default_rng(0), inp.gt_labels)
+        d = np.hypot(boxes[:, None, 0] - inp.gt_boxes[None, :, 0], boxes[:, None, 2] - inp.gt_boxes[None, :, 2])
+        assert centred == (neg & (d.min(axis=1) <= 0.3)).sum()
 
 
 def test_top_detections_tells_what_each_detection_lies_on():
