@@ -115,7 +115,8 @@ class ModelConfig:
     # proposals sit on both kinds of person, and at an IoU threshold the wrong-sized or
     # wrong-turned box centred on a cyclist (IoU 0.2-0.4) trains as background: more such boxes
     # than the cyclist has positives, crops that show the same rider (docs/results.md, issue 18).
-    # The per-class box deltas then learn to bring the box to the object's size. 0: off (IoU only)
+    # The per-class box deltas then learn to bring the box to the object's size. Off by default:
+    # at 0.3, one seed, no cyclist AP moved (docs/results.md). 0: off (IoU only)
     refine_centre_radius: float = 0.0
     refine_batch: int = 1024
     refine_pos_fraction: float = 0.5
