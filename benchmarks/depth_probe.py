@@ -88,8 +88,10 @@ def main() -> None:
                 refine_crops = model.roi_crops(feat, boxes, inp, "refine", rois)
                 rpn_crops = model.roi_crops(rpn_map, boxes, inp, "rpn", rois)
                 # under model.refine_geometry the head also reads the slid box's depth and RoI size
-                cls, box, ori = model.run_refine(model.fuse_crops(*refine_crops, "refine"),
-                                                 model.geometry_inputs(boxes, inp, rois))
+                # under model.refine_context the head also reads the grown crops
+                head_in = (model.roi_features(feat, boxes, inp, "refine", rois) if cfg.model.refine_context
+                           else model.fuse_crops(*refine_crops, "refine"))
+                cls, box, ori = model.run_refine(head_in, model.geometry_inputs(boxes, inp, rois))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
                 logits, _ = model.run_head(model.rpn, model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()

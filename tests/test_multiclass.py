@@ -597,21 +597,92 @@ def test_the_refinement_reads_the_boxes_geometry_when_asked(scene):
     assert config_from_dict(d).model.refine_geometry is False
 
 
-def test_a_model_with_the_boxes_geometry_trains_and_detects(scene, tmp_path):
+@pytest.mark.parametrize("option", ["model.refine_geometry=true", "model.refine_context=2"])
+def test_a_model_with_a_refinement_option_trains_and_detects(scene, tmp_path, option):
     out = tmp_path / "run"
-    res = train(make_config("tiny", [THREE, "model.refine_geometry=true", "train.stage_iters=1,1,2,1"],
+    res = train(make_config("tiny", [THREE, option, "train.stage_iters=1,1,2,1"],
                             mode="stereo"), scene, "train", out, progress=False)
     assert np.isfinite(list(res["losses"].values())).all() and res["losses"]["refine_cls"] > 0
     from tlnet.inference import load_model
 
     model, cfg = load_model(out / "final.pt", "cpu", ["model.score_threshold=0.0", "model.refine_iterate=box"])
-    assert cfg.model.refine_geometry
+    key = option.split("=")[0].split(".")[1]
+    assert getattr(cfg.model, key) == {"refine_geometry": True, "refine_context": 2.0}[key]
     inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
     d = model.predict(inp)
     assert len(d["boxes"]) and np.isfinite(d["boxes"]).all()
-    # the refinement's loss reaches the weights of the geometry's inputs
+    # the refinement's loss reaches the first layer's weights that read what the option adds:
+    # the geometry's 6 inputs (last), or the grown crops (the second half)
     model.train()
     losses = model.forward_train(inp, 3, np.random.default_rng(0))
     sum(v for k, v in losses.items() if k.startswith("refine")).backward()
     grad = model.refine.trunk[0].weight.grad
-    assert grad[:, -6:].abs().sum() > 0 and torch.isfinite(grad).all()
+    added = grad[:, -6:] if key == "refine_geometry" else grad[:, grad.shape[1] // 2:]
+    assert added.abs().sum() > 0 and torch.isfinite(grad).all()
+
+
+
+def test_grow_rois_by_hand():
+    from tlnet.model.detector import grow_rois
+
+    rois = torch.tensor([[0.0, 10.0, 20.0, 30.0, 60.0], [1.0, -4.0, 0.0, 4.0, 2.0]])
+    # centre (20, 40), 20 x 40 px -> 40 x 80 px; centre (0, 1), 8 x 2 -> 16 x 4
+    torch.testing.assert_close(grow_rois(rois, 2.0), torch.tensor([[0.0, 0.0, 0.0, 40.0, 80.0],
+                                                                  [1.0, -8.0, -1.0, 8.0, 3.0]]))
+    torch.testing.assert_close(grow_rois(rois, 1.0), rois)
+    # any leading shape, e.g. project_rois' (V, N, 5); the batch index is kept
+    stacked = torch.stack([rois, rois])
+    assert grow_rois(stacked, 3.0).shape == (2, 2, 5)
+    torch.testing.assert_close(grow_rois(stacked, 3.0)[..., 0], stacked[..., 0])
+    assert rois[0, 1] == 10.0  # the input is not changed
+
+
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_the_refinement_reads_a_grown_crop_when_asked(scene, mode):
+    """With model.refine_context=k the refinement's input is the tight fused crops' channels,
+    then the fused crops of the same RoIs grown k times; the RPN's input is unchanged."""
+    from tlnet.model.detector import grow_rois
+
+    frame = KittiDataset(scene, "train", stereo=mode == "stereo")[0]
+    feats, heads, rpn_in = {}, {}, {}
+    for k in (0.0, 2.0):
+        cfg = make_config("tiny", [THREE, f"model.refine_context={k}"], mode=mode).model
+        torch.manual_seed(0)
+        model = TLNet(cfg).eval()
+        heads[k] = model.refine.trunk[0].in_features
+        inp = make_input(frame, cfg)
+        with torch.no_grad():
+            _, feat, _ = model.features(inp)
+            feats[k], _ = model.refine_features(feat, inp.gt_boxes, inp)
+            rpn_map = model.rpn_map(feat)
+            rpn_in[k] = model.roi_features(rpn_map, inp.gt_boxes, inp, "rpn")
+            if k:
+                rpn_tight = model.fuse_crops(*model.roi_crops(rpn_map, inp.gt_boxes, inp, "rpn"), "rpn")
+                wide = model.fuse_crops(*model.roi_crops(feat, inp.gt_boxes, inp, "refine",
+                                                         grow_rois(model.project_rois(inp.gt_boxes, inp), k)),
+                                        "refine")
+                cls, box, ori = model.run_refine(feats[k], None)
+    c = feats[0.0].shape[1]
+    assert feats[2.0].shape == (feats[0.0].shape[0], 2 * c, *feats[0.0].shape[2:])
+    torch.testing.assert_close(feats[2.0][:, :c], feats[0.0], rtol=0, atol=0)  # same seed, same weights
+    torch.testing.assert_close(feats[2.0][:, c:], wide, rtol=0, atol=0)
+    # the grown crop sees something the tight one does not
+    assert (feats[2.0][:, c:] - feats[2.0][:, :c]).abs().max() > 1e-4
+    # the RPN reads its tight crops only
+    assert rpn_in[2.0].shape == rpn_in[0.0].shape
+    torch.testing.assert_close(rpn_in[2.0], rpn_tight, rtol=0, atol=0)
+    assert heads[2.0] == 2 * heads[0.0]
+    assert cls.shape == (feats[0.0].shape[0], 4) and torch.isfinite(cls).all()
+    # a head without the option refuses the doubled input rather than reading part of it
+    with pytest.raises(RuntimeError, match="shapes cannot be multiplied"):
+        TLNet(make_config("tiny", [THREE], mode=mode).model).eval().refine(feats[2.0])
+
+
+def test_refine_context_is_checked_and_old_checkpoints_have_it_off():
+    for bad in ("0.5", "-1"):
+        with pytest.raises(TLNetError, match=rf"model.refine_context must be 0 \(off\) or a number >= 1, got {bad}"):
+            make_config("tiny", [f"model.refine_context={bad}"])
+    assert make_config("tiny", ["model.refine_context=1.5"]).model.refine_context == 1.5
+    d = make_config("cpu", [THREE]).to_dict()
+    del d["model"]["refine_context"]
+    assert config_from_dict(d).model.refine_context == 0.0

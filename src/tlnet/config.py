@@ -147,6 +147,12 @@ class ModelConfig:
     # the crops alone do not say how large or how long the box is: the size that tells a
     # cyclist (1.76 m long) from a pedestrian (0.84 m). Off: crops only (the paper)
     refine_geometry: bool = False
+    # beyond the paper: the refinement also reads a second crop of each box's RoI grown by
+    # this factor about its centre (in each view; fused like the tight crop, its channels
+    # joined to the tight crop's). A 7 x 7 crop of a small box shows only the box: a cyclist's
+    # wheels look like a car's, and what tells them apart (a rider above, a car's body
+    # around) lies outside it (docs/results.md, issue 18). 0: off (the paper); else >= 1
+    refine_context: float = 0.0
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
     # beyond the paper: box voting. Each box the final NMS keeps becomes the score-weighted
@@ -558,6 +564,7 @@ MODEL_RULES = {
     "refine_gt_copies": _integer(0, " (0: none)"),
     "refine_gt_shift": _between(0, 1),
     "refine_geometry": _FLAG,
+    "refine_context": ((lambda v: _is_number(v) and (v == 0 or v >= 1)), "0 (off) or a number >= 1"),
     "orientation": _one_of("local", "global"),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),
@@ -651,7 +658,8 @@ def validate(cfg: Config) -> None:
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
                            "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0,
                            "anchor_cap_by_area": False, "rpn_sample_per_class": False,
-                           "rpn_class_outputs": False, "refine_geometry": False},
+                           "rpn_class_outputs": False, "refine_geometry": False,
+                           "refine_context": 0.0},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones

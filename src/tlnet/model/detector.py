@@ -52,7 +52,16 @@ from .postprocess import after_alignment, class_rows, nms_topk, proposals, refin
 
 CELL = 32  # pool5 stride in input pixels
 
-__all__ = ["CELL", "FrameInput", "TLNet", "Targets", "make_input", "nms_topk", "preprocess"]
+__all__ = ["CELL", "FrameInput", "TLNet", "Targets", "grow_rois", "make_input", "nms_topk", "preprocess"]
+
+
+def grow_rois(rois: torch.Tensor, factor: float) -> torch.Tensor:
+    """(..., 5) RoIs (batch index, x1, y1, x2, y2) grown ``factor`` times in width and height
+    about their centres; the batch index is kept. Pure. Where a grown RoI leaves the map,
+    RoIAlign reads zeros for samples more than a pixel outside it."""
+    centre = (rois[..., 1:3] + rois[..., 3:5]) / 2
+    half = (rois[..., 3:5] - rois[..., 1:3]) * (factor / 2)
+    return torch.cat([rois[..., :1], centre - half, centre + half], dim=-1)
 
 
 class TLNet(nn.Module):
@@ -70,6 +79,7 @@ class TLNet(nn.Module):
         ref_c = fused_channels(cfg.pyramid_channels, cfg.fusion_refine) if self.stereo else cfg.pyramid_channels
         self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout,
                            len(cfg.classes) if cfg.rpn_class_outputs else 1)
+        ref_c *= 2 if cfg.refine_context else 1  # the grown crops' channels join the tight ones'
         self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
                                  cfg.refine_fc_layers, cfg.dropout,
                                  GEOMETRY_FEATURES if cfg.refine_geometry else 0)
@@ -211,8 +221,18 @@ class TLNet(nn.Module):
     def roi_features(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str,
                      rois=None, first: int = 0) -> torch.Tensor:
         """The head input of 3D boxes: (N, C', size, size) left crops in mono; in stereo the
-        left and right crops of :meth:`roi_crops` fused as the config's fusion says."""
-        return self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage, rois, first), stage)
+        left and right crops of :meth:`roi_crops` fused as the config's fusion says. Under
+        ``refine_context`` k the refinement's input is (N, 2C', size, size): the tight crops'
+        channels, then those of the crops of the same RoIs grown k times (:func:`grow_rois`),
+        fused alike (their own s_i in stereo)."""
+        k = self.cfg.refine_context if stage == "refine" else 0
+        if k and rois is None:
+            rois = self.project_rois(boxes, inp, first)
+        x = self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage, rois, first), stage)
+        if not k:
+            return x
+        wide = self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage, grow_rois(rois, k), first), stage)
+        return torch.cat([x, wide], dim=1)
 
     def fuse_crops(self, left: torch.Tensor, right, stage: str) -> torch.Tensor:
         """Head input from :meth:`roi_crops`' output: ``left`` as it is in mono (``right`` is
