@@ -253,3 +253,42 @@ def test_post_align_applies_the_detector_s_nms_and_vote_by_hand():
     np.testing.assert_allclose(voted.box2d, project_box3d_to_2d(voted.boxes, P2, (1242, 375))[0])
     assert list(voted.score) == [0.9, 0.6]
     assert len(post_align(Objects(score=np.zeros(0)), P2, (1242, 375), 0.5, 0.8)) == 0
+
+
+def test_class_probe_table_by_hand():
+    cp = _load("class_probe")
+    assert cp.band_names([20.0, 35.0]) == ["0-20 m", "20-35 m", "35+ m"]
+    # two cyclists near (one called a cyclist, one a pedestrian), one far, called background
+    rows = {("Cyclist", 0): np.array([[0.1, 0.1, 0.2, 0.6], [0.1, 0.1, 0.5, 0.3]]),
+            ("Cyclist", 2): np.array([[0.7, 0.1, 0.1, 0.1]])}
+    lines = cp.table(rows, ["Car", "Pedestrian", "Cyclist"], [20.0, 35.0])
+    assert lines[0] == "| true class, depth | boxes | p(bg) | p(Car) | p(Pedestrian) | p(Cyclist) | argmax right |"
+    assert lines[2] == "| Cyclist, 0-20 m | 2 | 0.10 | 0.10 | 0.35 | 0.45 | 50 % |"
+    assert lines[3] == "| Cyclist, 35+ m | 1 | 0.70 | 0.10 | 0.10 | 0.10 | 0 % |"
+    # all bands: the three boxes' mean, one of three right; no Car row without cars
+    assert lines[4] == "| Cyclist, all | 3 | 0.30 | 0.10 | 0.27 | 0.33 | 33 % |"
+    assert len(lines) == 5
+
+
+def test_class_probe_reads_each_true_box_once(scene):
+    # the two-car scene: one softmax row per labelled car, each a distribution
+    import torch
+
+    from tlnet.config import make_config
+    from tlnet.data.dataset import KittiDataset
+    from tlnet.evaluation.kitti import objects_in_difficulty
+    from tlnet.model.detector import TLNet
+
+    cp = _load("class_probe")
+    cfg = make_config("tiny", ["model.refine_geometry=true", "model.refine_context=2"])
+    torch.manual_seed(0)
+    model = TLNet(cfg.model).eval()
+    ds = KittiDataset(scene, "train", stereo=True)
+    rows = cp.probe(model, cfg, ds, 1, [20.0, 35.0])
+    cars = ds[0].labels.of_type("Car")
+    want = objects_in_difficulty(cars, "moderate").sum()
+    assert want > 0 and sum(len(v) for v in rows.values()) == want
+    for (c, band), p in rows.items():
+        assert c == "Car" and p.shape[1] == 2 and np.allclose(p.sum(1), 1.0, atol=1e-5)
+        z = cars.boxes[objects_in_difficulty(cars, "moderate"), 2]
+        assert (np.searchsorted([20.0, 35.0], z, side="right") == band).sum() == len(p)
