@@ -33,8 +33,6 @@ Prints the means per shift and draws them (``--plot``). No training, a minute or
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
 
@@ -48,25 +46,32 @@ from tlnet.model.anchors import decode_refine
 from tlnet.model.coherence import coherence_scores
 from tlnet.model.detector import make_input
 
+import common  # benchmarks/ is on sys.path when run as a script
+
 
 def slide(boxes: np.ndarray, P2: np.ndarray, dz) -> np.ndarray:
     """(N, 7) boxes moved along the left camera's ray through their bottom centre by ``dz`` metres of depth."""
     return slide_along_ray(boxes, P2, dz)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--shifts", default="-4,-3,-2,-1,-0.5,0,0.5,1,2,3,4")
+def parse_args(argv=None):
+    ap = common.parser(__doc__)
+    common.add_checkpoint(ap, required=True)
+    common.add_data(ap)
+    common.add_split(ap, "val")
+    common.add_frames(ap, 200)
+    ap.add_argument("--shifts", type=common.comma_list(float), default=[-4, -3, -2, -1, -0.5, 0, 0.5, 1, 2, 3, 4],
+                    help="depth shifts in m (default -4,-3,-2,-1,-0.5,0,0.5,1,2,3,4; write --shifts=-4,...)")
     ap.add_argument("--max-depth", type=float, default=50.0, help="cars nearer than this (m; default 50)")
     ap.add_argument("--plot", default=None)
-    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's default, all cores)")
-    args = ap.parse_args()
+    common.add_threads(ap)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
     provenance.use_threads(args.threads)
-    shifts = [float(s) for s in args.shifts.split(",")]
+    shifts = args.shifts
     model, cfg = load_model(args.checkpoint, "cpu")
     print(provenance.describe(model.precision))
     stereo = model.stereo

@@ -18,7 +18,6 @@ already taken by a better detection, another labelled object within 2 m, or noth
 
 from __future__ import annotations
 
-import argparse
 import copy
 
 import numpy as np
@@ -26,6 +25,8 @@ import numpy as np
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import read_labels
 from tlnet.evaluation import evaluate
+
+import common  # benchmarks/ is on sys.path when run as a script
 
 VARIANTS = {"as predicted": (), "true yaw": ("yaw",), "true size": ("size",), "true depth": ("z",),
             "true lateral (x)": ("x",), "true height (y)": ("y",), "true yaw + size": ("yaw", "size"),
@@ -107,18 +108,18 @@ def top_detections(gts: list, dets: list, cls: str, radius: float, tops=(50, 100
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--results", required=True)
-    ap.add_argument("--split", default="val")
+def main(argv=None) -> None:
+    ap = common.parser(__doc__)
+    common.add_data(ap)
+    ap.add_argument("--results", required=True, help="a folder of KITTI result files (tlnet infer --out)")
+    common.add_split(ap, "val")
     ap.add_argument("--metric", default="3d", choices=("3d", "bev"))
     ap.add_argument("--iou", default="0.5", help="a threshold the evaluator has for the class "
                     "(Car: 0.3/0.5/0.7; Pedestrian, Cyclist: 0.25/0.5)")
     ap.add_argument("--class", dest="cls", default="Car")
     ap.add_argument("--radius", type=float, default=None, help="matching radius in m "
                     "(default 2 for cars, 1 for the small classes)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     radius = default_radius(args.cls) if args.radius is None else args.radius
     ds = KittiDataset(args.data, args.split)
     gts = [ds.labels(fid) for fid in ds.ids]

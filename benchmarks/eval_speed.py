@@ -1,4 +1,8 @@
-"""Benchmark ``tlnet eval`` end to end on a KITTI-val-sized synthetic set.
+"""Benchmark ``tlnet eval`` end to end on a KITTI-val-sized synthetic set; with ``--iou``, the
+pairwise rotated ``iou_3d`` it rests on.
+
+    python benchmarks/eval_speed.py [--frames 3769] [--repeat 3] [--seed 0] [--keep DIR] [--r40]
+    python benchmarks/eval_speed.py --iou
 
 Makes N frames (default 3,769, the size of KITTI val1) of KITTI-like Car labels
 (about 6 per frame, plus Vans, Pedestrians and DontCare regions; 2D boxes, truncation
@@ -6,14 +10,17 @@ and occlusion derived from the 3D boxes with a KITTI-like P2) and a noisy predic
 set (position / size / yaw noise growing with depth, some pi-flipped headings,
 misses, false positives, scores), writes both as KITTI files into a temporary
 folder, then times ``tlnet eval`` as a subprocess from process start to JSON
-written, and prints the figures and the table.
+written, and prints the data line, ``wall (process start -> JSON written): best T s, runs
+...; evaluator's own wall_time_s T`` and the evaluator's table.
 
-    python benchmarks/eval_speed.py [--frames 3769] [--repeat 3] [--keep DIR] [--r40]
+``--iou`` times ``iou_3d`` for 1,000 x 1,000 boxes in two cases: boxes spread over a
+KITTI-like scene (most pairs cannot overlap and are skipped by the bounding-circle test) and
+boxes crowded into 2 x 2 m (every pair is clipped), the worst case; one line each
+(``...: iou_3d 1000 x 1000 in T s, P% of pairs overlap``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -27,7 +34,9 @@ import numpy as np
 
 from tlnet.atomic import atomic_write_text
 from tlnet.data.kitti import format_label_line
-from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
+from tlnet.geometry import alpha_from_ry, iou_3d, project_box3d_to_2d
+
+import common  # benchmarks/ is on sys.path when run as a script
 
 F = 721.5377
 P2 = np.array([[F, 0.0, 609.5593, 44.85728], [0.0, F, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]])
@@ -131,19 +140,36 @@ def make_dataset(root: Path, n_frames: int, seed: int = 0) -> dict:
     return {"frames": n_frames, "cars": n_gt, "detections": n_det}
 
 
-def tlnet_command() -> list[str]:
-    exe = Path(sys.executable).with_name("tlnet")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "tlnet.cli"]
+def iou_boxes(rng, n: int, spread_x: float, spread_z: float) -> np.ndarray:
+    """(n, 7) car-sized boxes, x within +-spread_x m, z in 5 .. 5 + spread_z m, any heading."""
+    return np.c_[rng.uniform(-spread_x, spread_x, n), rng.uniform(1.5, 1.8, n), rng.uniform(0, spread_z, n) + 5,
+                 rng.uniform(1.4, 1.7, n), rng.uniform(1.5, 1.8, n), rng.uniform(3.5, 4.5, n), rng.uniform(-3.2, 3.2, n)]
+
+
+def iou_speed() -> None:
+    """--iou: the two cases of the module docstring, one line each."""
+    rng = np.random.default_rng(0)
+    for name, sx, sz in (("KITTI-like scene (x +-30 m, z 5-75 m)", 30, 70), ("crowded (all pairs overlap)", 1, 2)):
+        a, b = iou_boxes(rng, 1000, sx, sz), iou_boxes(rng, 1000, sx, sz)
+        iou_3d(a[:10], b[:10])
+        t = time.perf_counter()
+        iou = iou_3d(a, b)
+        dt = time.perf_counter() - t
+        print(f"{name}: iou_3d 1000 x 1000 in {dt:.3f} s, {(iou > 0).mean() * 100:.1f}% of pairs overlap")
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=3769)
+    ap = common.parser(__doc__)
+    common.add_frames(ap, 3769, "synthetic frames (default 3769, the size of KITTI val1)")
     ap.add_argument("--repeat", type=int, default=3, help="timed runs (the best and all are printed)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", help="write the data set here and keep it (default: a temporary folder)")
     ap.add_argument("--r40", action="store_true", help="print the R40 table")
+    ap.add_argument("--iou", action="store_true", help="time pairwise iou_3d instead (no data set, no eval)")
     args = ap.parse_args(argv)
+    if args.iou:
+        iou_speed()
+        return 0
 
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tlnet_eval_bench_"))
     if args.keep and root.exists():
@@ -153,7 +179,7 @@ def main(argv=None) -> int:
         stats = make_dataset(root, args.frames, args.seed)
         print(f"data: {stats['frames']} frames, {stats['cars']} cars, {stats['detections']} detections "
               f"(made in {time.perf_counter() - t:.1f} s) in {root}")
-        cmd = tlnet_command() + ["eval", "--label-dir", str(root / "label_2"), "--result-dir", str(root / "results"),
+        cmd = common.tlnet_command() + ["eval", "--label-dir", str(root / "label_2"), "--result-dir", str(root / "results"),
                                  "--split", str(root / "val.txt"), "--json", str(root / "eval.json")]
         if args.r40:
             cmd.append("--r40")

@@ -3,8 +3,9 @@
 Every row is trained with the same data, seed, preset and schedule, evaluated on the
 same split with ``tlnet eval``'s code, and printed as Markdown tables (R11, as the paper):
 
-    python benchmarks/experiments.py --data data/synth --out runs/exp \
-        --rows mono,stereo,add,concat [--seeds 0,1,2] [--preset cpu] [--set key=value ...]
+    python benchmarks/experiments.py --data data/synth --out runs/exp \\
+        --rows mono,stereo,add,concat [--seeds 0,1,2] [--preset cpu] [--split train]
+        [--val-split val] [--threads N] [--set key=value ...]
 
 With ``--seeds`` every row is trained once per seed (``RUN = OUT/ROW_sSEED``, ``--set
 train.seed=SEED``) and the tables give each seed and the mean +- std (population std over
@@ -40,15 +41,14 @@ can be rerun after an interruption (training itself resumes with ``tlnet train -
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-
 from tlnet.evaluation.report import build_report, class_table, paper_tables, seed_summary  # noqa: F401
+
+import common  # benchmarks/ is on sys.path when run as a script
 
 CPU_STEREO_ITERS = "400,800,3000,400"  # tlnet.config.CPU_STEREO_ITERS
 
@@ -124,23 +124,27 @@ def without_model_sets(argv: list) -> list:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
+    ap = common.parser(__doc__)
+    common.add_data(ap)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--rows", default="mono,stereo")
-    ap.add_argument("--seeds", default=None, help="comma-separated seeds: each row once per seed, mean +- std")
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--split", default="train")
+    ap.add_argument("--rows", type=common.comma_list(), default=["mono", "stereo"],
+                    help=f"comma-separated rows of {', '.join([*ROWS, *DERIVED])} (default mono,stereo)")
+    ap.add_argument("--seeds", type=common.comma_list(int), default=None,
+                    help="comma-separated seeds: each row once per seed, mean +- std")
+    common.add_preset(ap)
+    common.add_split(ap, "train", "the training split (default train)")
     ap.add_argument("--val-split", default="val")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--threads", type=int, default=0, help="torch threads per training (0: default), e.g. 1 "
-                    "when two rows run side by side")
+    common.add_sets(ap, "a config override of every row's training (repeatable)")
+    common.add_threads(ap, "torch threads per training (0: default), e.g. 1 when two rows run side by side")
     args = ap.parse_args()
-    tlnet = [sys.executable, "-m", "tlnet"]
+    unknown = [r for r in args.rows if r not in ROWS and r not in DERIVED]
+    if unknown:
+        ap.error(f"--rows: unknown row(s) {', '.join(unknown)}")
+    tlnet = common.tlnet_command()
     out = Path(args.out)
     results, timing = {}, {}
-    seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [None]
-    runs = [(name, seed) for seed in seeds for name in args.rows.split(",")]  # every row's seed 0 first
+    seeds = args.seeds or [None]
+    runs = [(name, seed) for seed in seeds for name in args.rows]  # every row's seed 0 first
     runs = with_sources(runs)
     for name, seed in runs:
         key = name if seed is None else f"{name}_s{seed}"
@@ -153,13 +157,13 @@ def main() -> None:
             if not ev.exists() or ev.stat().st_mtime < src.stat().st_mtime:
                 t_infer = run(tlnet + ["infer", "--checkpoint", str(src), "--data", args.data, "--split",
                                        args.val_split, "--out", str(run_dir / "results"), "--no-progress", "--force"]
-                              + sum((["--set", s] for s in settings), []))
+                              + common.set_args(settings))
                 evaluate(tlnet, args, run_dir, ev)
                 timing[key] = {"infer_s": round(t_infer)}
             results[key] = json.loads(ev.read_text())
             continue
         if not (ckpt.exists() and ev.exists()):
-            extra = sum((["--set", s] for s in args.overrides), [])
+            extra = common.set_args(args.overrides)
             if seed is not None:
                 extra += ["--set", f"train.seed={seed}"]
             if args.threads:

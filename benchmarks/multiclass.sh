@@ -10,7 +10,9 @@
 # EVAL_DATA (default data/kl2k) must hold ImageSets/val300.txt (its first 300 val frames:
 # head -300 data/kl2k/ImageSets/val.txt > data/kl2k/ImageSets/val300.txt). Rerunning resumes
 # the training from RUN/last.pt and skips the steps already done. Writes RUN/ (the training),
-# RUN_surf/results, RUN_surf/eval.json and RUN_surf/breakdown_*.txt.
+# RUN_surf/results, RUN_surf/eval.json and RUN_surf/breakdown_*.txt (benchmarks/error_breakdown.py's
+# output for Pedestrian and Cyclist AP_BEV@0.5 and Car AP_3D@0.5); prints the commands' own
+# output and, last, "done: RUN_surf/eval.json".
 set -euo pipefail
 if [ $# -lt 3 ]; then
   echo "usage: bash benchmarks/multiclass.sh TRAIN_DATA RUN SEED [--set KEY=VALUE ...]" >&2
@@ -35,7 +37,7 @@ if [ ! -f "$run/final.pt" ]; then
 fi
 if [ ! -f "${run}_surf/eval.json" ]; then
   tlnet infer --checkpoint "$run/final.pt" --data "$eval_data" --split val300 --out "${run}_surf/results" \
-    --no-progress --force --set model.stereo_align=true --set model.align_vote_iou=0
+    --no-progress --force --set model.stereo_align=true --set model.align.vote_iou=0
   tlnet eval --label-dir "$eval_data/training/label_2" --result-dir "${run}_surf/results" --split "$split" \
     --json "${run}_surf/eval.json"
 fi

@@ -6,8 +6,8 @@ truths (docs/evaluation.md), so the check takes the training frames with the mos
 *moderate* cars.
 
 Usage:
-    python benchmarks/overfit.py --data ROOT --out RUN [--frames 16] [--mode mono]
-        [--set train.stage_iters=100,200,3000,1200 ...]
+    python benchmarks/overfit.py --data ROOT --out RUN [--split train] [--frames 16] [--mode mono]
+        [--preset cpu] [--set train.stage_iters=100,200,3000,1200 ...]
 
 Prints the chosen frame ids, the validation AP logged during training (RUN/val.csv) and
 the final paper-style tables on those frames.
@@ -15,7 +15,6 @@ the final paper-style tables on those frames.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -31,6 +30,8 @@ from tlnet.inference import load_model, predict_dataset
 from tlnet.atomic import atomic_write_text
 from tlnet.training import train
 
+import common  # benchmarks/ is on sys.path when run as a script
+
 # memorising needs no regularisation; the flip would show every frame two ways
 DEFAULTS = ["model.dropout=0.0", "train.flip=0.0", "train.stage_iters=100,200,3000,1200", "train.val_every=800"]
 
@@ -40,16 +41,16 @@ def moderate_count(objects, cls="Car") -> int:
     return int(objects_in_difficulty(o, "moderate").sum())
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--split", default="train")
-    ap.add_argument("--frames", type=int, default=16)
-    ap.add_argument("--mode", default="mono", choices=("mono", "stereo"))
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    args = ap.parse_args()
+def main(argv=None) -> None:
+    ap = common.parser(__doc__)
+    common.add_data(ap)
+    ap.add_argument("--out", required=True, help="the run folder (reused when it holds final.pt)")
+    common.add_split(ap, "train")
+    common.add_frames(ap, 16, "frames trained on and evaluated (those with the most moderate cars; default 16)")
+    common.add_mode(ap, "mono")
+    common.add_preset(ap)
+    common.add_sets(ap)
+    args = ap.parse_args(argv)
     ds = KittiDataset(args.data, args.split)
     counts = np.array([moderate_count(ds.labels(fid)) for fid in ds.ids])
     chosen = sorted(ds.ids[i] for i in np.argsort(-counts, kind="stable")[: args.frames])

@@ -2,7 +2,8 @@
 
 Usage:
     python benchmarks/scale_speed.py --data ROOT [--preset cpu] [--mode stereo]
-        [--steps 40] [--layouts 1x1,1x2,2x1] [--threads-per-machine 2] [--json OUT.json]
+        [--steps 40] [--layouts 1x1,1x2,2x1] [--threads-per-machine 2] [--set key=value ...]
+        [--json OUT.json]
 
 Each layout ``KxB`` is a real ``tlnet train`` run of K processes (torchrun, gloo on the
 CPU, nccl on CUDA) with ``train.batch_size=B``, over the same first ``--steps`` steps
@@ -11,12 +12,13 @@ refinement, SGD), from scratch, in a fresh run folder. The CPU threads of the ma
 (``--threads-per-machine``) are split evenly over the K processes, so 1x1 and 2x1 use
 the same cores. Reported: steps/s and frames/s (steps x K x B / seconds, the training
 loop's own clock: model construction and data indexing excluded, PNG decoding of the
-first frames included), and the speed-up over the first layout.
+first frames included), and the speed-up over the first layout. Prints each layout's figures
+as it finishes, then a Markdown table of all (``| layout (processes x frames) | threads each |
+steps/s | frames/s | vs 1x1 |``); ``--json`` also writes the rows and the arguments.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -27,6 +29,8 @@ import time
 from pathlib import Path
 
 from tlnet import provenance
+
+import common  # benchmarks/ is on sys.path when run as a script
 
 LINE = re.compile(r"trained (\d+) iterations in (\d+) s \(([\d.]+) it/s, ([\d.]+) frames/s")
 
@@ -40,7 +44,7 @@ def run_layout(data, procs: int, batch: int, steps: int, preset: str, mode: str,
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={procs}"] \
         if procs > 1 else [sys.executable]
     cmd = launcher + ["-m", "tlnet", "train", "--data", str(data), "--out", str(out), "--preset", preset, "--mode",
-                      mode, "--no-progress"] + sum((["--set", s] for s in sets), [])
+                      mode, "--no-progress"] + common.set_args(sets)
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     print("+ " + " ".join(cmd), flush=True)
     t = time.time()
@@ -58,21 +62,32 @@ def run_layout(data, procs: int, batch: int, steps: int, preset: str, mode: str,
             "frames_per_s": round(n * procs * batch / seconds, 3), "wall_s": round(wall, 1)}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--mode", default="stereo", choices=("mono", "stereo"))
+def parse_layout(text: str) -> tuple:
+    """"KxB" -> (K processes, B frames each)."""
+    procs, batch = (int(v) for v in text.lower().split("x"))
+    if procs < 1 or batch < 1:
+        raise ValueError(text)
+    return procs, batch
+
+
+def main(argv=None) -> None:
+    ap = common.parser(__doc__)
+    common.add_data(ap)
+    common.add_preset(ap)
+    common.add_mode(ap)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--layouts", default="1x1,1x2,2x1", help="KxB: K processes of B frames each")
     ap.add_argument("--threads-per-machine", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    ap.add_argument("--json", default=None)
-    args = ap.parse_args()
+    common.add_sets(ap)
+    common.add_json(ap, "also write the rows and the arguments as JSON to this file")
+    args = ap.parse_args(argv)
+    try:
+        layouts = [parse_layout(v) for v in args.layouts.split(",")]
+    except ValueError:
+        ap.error(f"--layouts {args.layouts}: comma-separated KxB, e.g. 1x1,1x2,2x1")
     rows = []
     with tempfile.TemporaryDirectory(prefix="tlnet_scale_") as tmp:
-        for layout in args.layouts.split(","):
-            procs, batch = (int(v) for v in layout.lower().split("x"))
+        for procs, batch in layouts:
             threads = max(1, args.threads_per_machine // procs)
             rows.append(run_layout(args.data, procs, batch, args.steps, args.preset, args.mode, threads,
                                    args.overrides, Path(tmp)))

@@ -1,32 +1,53 @@
-"""Training speed per stage, the projected wall time of a schedule, and inference cost.
+"""Training speed: per stage, the projected wall time of a schedule, and inference cost; or
+whole ``tlnet train`` processes of this tree against another checkout.
 
 Usage:
     python benchmarks/train_speed.py --data ROOT [--preset cpu] [--modes mono,stereo]
         [--compare fp32,bf16] [--sizes 416x128,832x256] [--iterations 60] [--breakdown]
-        [--infer-frames 20] [--set key=value ...]
+        [--infer-frames 20] [--threads N] [--set key=value ...]
 
-For every input size, mode and precision (``--compare``; default: the preset's own
-``train.precision``), one run of this script times ``--iterations`` optimiser steps of
-each stage (objectness; + RPN; + refinement; SGD) on frames of the training split,
+    git worktree add ../tlnet-base c2a14c8          # the version to compare against
+    python benchmarks/train_speed.py --wall --base-src ../tlnet-base/src --data data/synth2k \\
+        [--modes stereo,mono] [--preset cpu] [--set train.stage_iters=100,200,680,100] [--set ...]
+
+Steps (the default). For every input size, mode and precision (``--compare``; default: the
+preset's own ``train.precision``), one run of this script times ``--iterations`` optimiser
+steps of each stage (objectness; + RPN; + refinement; SGD) on frames of the training split,
 after a few warm-up steps, and multiplies by the preset's ``train.stage_iters``; then
 ``model.predict`` on ``--infer-frames`` frames of the val split (ms per frame, and the
 share spent outside the backbone). Weights start from scratch, so the anchor count
 (objectness filter, capped at ``model.max_anchors``) is the untrained worst case.
 Frames are preprocessed before timing: this measures the step, not PNG decoding (which
-``tlnet train`` does in a DataLoader worker). Run it on a quiet machine.
+``tlnet train`` does in a DataLoader worker). Run it on a quiet machine. Prints one line
+per run (``WxH MODE PRECISION: objectness T ms/it, ...; projected schedule M min``)
+and a Markdown table of all of them.
 
 ``--breakdown`` also prints where a refinement-stage step and a prediction spend their
 time (the detector's named parts, plus backward and the optimiser step).
 
 The timings are for the CPU: steps are timed without CUDA synchronisation and without the
-fp16 GradScaler that ``tlnet train`` adds on a GPU.
+fp16 GradScaler that ``tlnet train`` adds on a GPU. ``--threads N`` is ``--set
+train.threads=N``.
+
+``--wall``: for each mode (default stereo,mono), the same command (``tlnet train --preset P
+--mode M --no-progress`` plus the ``--set`` items, same data, split and seed) runs once with
+``PYTHONPATH`` pointing at ``--base-src`` and once at this tree's ``src/``, one after the
+other on an otherwise idle machine, each from process start to exit (imports, dataset
+checks, PNG decoding, the schedule, the final checkpoint). ``--set`` keys the base version
+does not know are refused by it, so give only keys both understand. Prints a table of the
+seconds of each and the speed-up.
 """
 
 from __future__ import annotations
 
-import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
 from contextlib import nullcontext
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,7 +59,11 @@ from tlnet.model.detector import TLNet, make_input
 from tlnet.timing import PartTimer
 from tlnet.training import make_optimizer
 
+import common  # benchmarks/ is on sys.path when run as a script
+
 STAGES = ("objectness", "+rpn", "+refinement", "sgd")
+HERE = Path(__file__).resolve().parents[1] / "src"  # this tree's package, for --wall
+LAUNCH = "import sys; from tlnet.cli import main; sys.exit(main())"
 
 
 def time_training(model, cfg, inputs, iterations: int, timer: PartTimer | None = None) -> list:
@@ -92,32 +117,88 @@ def print_parts(title: str, timer: PartTimer, steps: int) -> None:
         print(f"| {name} | {1000 * sec / steps:.1f} | {100 * sec / whole:.1f} % |")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split", default="train")
-    ap.add_argument("--val-split", default="val")
-    ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--modes", default="stereo", help="comma-separated: mono,stereo")
-    ap.add_argument("--mode", dest="modes", help=argparse.SUPPRESS)
-    ap.add_argument("--compare", default=None, help="comma-separated precisions, e.g. fp32,bf16")
-    ap.add_argument("--sizes", default=None, help="comma-separated WxH inputs, e.g. 416x128,832x256")
+def timed_train(src: Path, data: str, split: str, preset: str, mode: str, sets: list, out: Path) -> float:
+    """Seconds of one whole ``tlnet train`` process of the package under ``src`` (--wall)."""
+    cmd = [sys.executable, "-c", LAUNCH, "train", "--data", data, "--split", split, "--mode", mode,
+           "--preset", preset, "--out", str(out), "--no-progress"] + common.set_args(sets)
+    env = dict(os.environ, PYTHONPATH=str(src))
+    t = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t
+
+
+def wall(args) -> None:
+    """--wall: the base checkout's and this tree's ``tlnet train``, one after the other, per mode."""
+    data = str(Path(args.data).resolve())
+    base = Path(args.base_src).resolve()
+    print(f"| mode | {base} (s) | this tree (s) | speed-up |\n|---|---|---|---|", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in args.modes:
+            secs = []
+            for k, src in enumerate((base, HERE)):
+                out = Path(tmp) / f"{mode}{k}"
+                secs.append(timed_train(src, data, args.split, args.preset, mode, args.overrides, out))
+                shutil.rmtree(out)
+            print(f"| {mode} | {secs[0]:.0f} | {secs[1]:.0f} | {secs[0] / secs[1]:.2f}x |", flush=True)
+
+
+def parse_size(text: str) -> tuple:
+    """"832x256" -> (832, 256)."""
+    width, height = (int(v) for v in text.lower().split("x"))
+    return width, height
+
+
+def parse_args(argv=None):
+    ap = common.parser(__doc__)
+    common.add_data(ap)
+    common.add_split(ap, "train")
+    ap.add_argument("--val-split", default="val", help="split of the inference timing (default val)")
+    common.add_preset(ap)
+    common.add_modes(ap, None)
+    ap.add_argument("--compare", type=common.comma_list(), default=None,
+                    help="comma-separated precisions, e.g. fp32,bf16")
+    ap.add_argument("--sizes", type=common.comma_list(), default=None,
+                    help="comma-separated WxH inputs, e.g. 416x128,832x256")
     ap.add_argument("--iterations", type=int, default=60)
     ap.add_argument("--infer-frames", type=int, default=20, help="0: no inference timing")
     ap.add_argument("--breakdown", action="store_true")
-    ap.add_argument("--set", dest="overrides", action="append", default=[])
-    args = ap.parse_args()
+    common.add_threads(ap, "torch CPU threads: --set train.threads=N (default 0: the preset's)")
+    common.add_sets(ap)
+    ap.add_argument("--wall", action="store_true", help="whole tlnet train processes against --base-src")
+    ap.add_argument("--base-src", default=None, help="--wall: the src/ folder of the version to compare against")
+    args = ap.parse_args(argv)
+    if args.wall and not args.base_src:
+        ap.error("--wall needs --base-src DIR (the src/ folder of the version to compare against)")
+    if args.base_src and not args.wall:
+        ap.error("--base-src is for --wall")
+    if args.wall and (args.compare or args.sizes or args.breakdown):
+        ap.error("--compare, --sizes and --breakdown time steps; --wall times whole processes")
+    if args.modes is None:
+        args.modes = ["stereo", "mono"] if args.wall else ["stereo"]
+    if args.threads:
+        args.overrides = args.overrides + [f"train.threads={args.threads}"]
+    try:
+        args.sizes = [parse_size(s) for s in args.sizes] if args.sizes else None
+    except ValueError:
+        ap.error("--sizes: WxH inputs, e.g. 416x128,832x256")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.wall:
+        wall(args)
+        return
     base = make_config(args.preset, args.overrides)
-    precisions = args.compare.split(",") if args.compare else [base.train.precision]
-    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")] if args.sizes else \
-        [(base.model.image_width, base.model.image_height)]
-    provenance.use_threads(base.train.threads)  # --set train.threads=N
+    precisions = args.compare or [base.train.precision]
+    sizes = args.sizes or [(base.model.image_width, base.model.image_height)]
+    provenance.use_threads(base.train.threads)  # --threads N, or --set train.threads=N
     print(provenance.describe())
     print(f"preset {args.preset}, schedule {base.train.stage_iters}, "
           f"{args.iterations} timed steps per stage")
     rows = []
     for width, height in sizes:
-        for mode in args.modes.split(","):
+        for mode in args.modes:
             cfg = make_config(args.preset, args.overrides + [f"model.image_width={width}",
                                                              f"model.image_height={height}"], mode=mode)
             stereo = mode == "stereo"
@@ -149,7 +230,7 @@ def main() -> None:
                         print_parts(f"{label}: inference, ms per frame", itimer, len(infer_inputs))
     print("\n| input | mode | precision | " + " | ".join(f"{s} ms/it" for s in STAGES)
           + " | projected schedule | inference ms/frame | outside the backbone |")
-    print("|---" * 9 + "|")
+    print("|---" * 10 + "|")
     for r in rows:
         infer = (f"{r['infer_ms']:.1f} | {100 * (1 - r['backbone_ms'] / r['infer_ms']):.0f} %"
                  if "infer_ms" in r else "- | -")

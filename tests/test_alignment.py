@@ -149,7 +149,7 @@ def test_surface_fractions_by_type_and_the_detector_passes_each_class(monkeypatc
     assert seen["surface"].tolist() == [list(SURFACE["Cyclist"]), [1.0, 1.0], list(SURFACE["Pedestrian"])]
     model.align(boxes, inp)  # no labels: the first class's (Car)
     assert seen["surface"].tolist() == [[1.0, 1.0]] * 3
-    model.cfg.align_surface = False
+    model.cfg.align.surface = False
     model.align(boxes, inp, np.array([1, 1, 1]))
     assert seen["surface"] is None
 
@@ -217,25 +217,6 @@ def test_a_rendered_car_given_the_wrong_heading_turns_back():
     assert np.array_equal(same.boxes[:, 6], truth[:, 6])
 
 
-def test_a_car_mostly_hidden_behind_another_is_not_pulled_onto_it_with_occlusion_on():
-    cfg = make_config("cpu").model
-    boxes = np.array([[0.5, 0, 6.0, 1.5, 1.6, 3.9, 0.0], [-0.3, 0, 9.5, 1.5, 1.7, 4.2, 0.0]])
-    scene = make_scene(["Car"] * 2, boxes, place_on_plane=True, seed=6)
-    fr = render_scene(scene, 1242, 375)
-    assert 0.1 < fr.visible_fraction[1] < 0.4  # the far car: a quarter visible
-    left, right = preprocess(fr.left.image, cfg), preprocess(fr.right.image, cfg)
-    truth = np.stack([o.box for o in scene.objects])
-    args = (left, right, fr.calib["P2"], fr.calib["P3"], (1242, 375))
-    pulled = align_depth(truth, *args, yaws=8, yaw_gain=0.1)
-    assert pulled.boxes[1, 2] < truth[1, 2] - 1.0  # the near car's pixels drew it more than a metre nearer
-    kept = align_depth(truth, *args, yaws=8, yaw_gain=0.1, occlusion=True)
-    assert abs(kept.boxes[1, 2] - truth[1, 2]) < 0.3 and abs(kept.boxes[0, 2] - truth[0, 2]) < 0.3
-    # a second guess at the same car (nearly the same image box) is no occluder: both find the car
-    twice = np.stack([truth[0], slide_along_ray(truth[:1], fr.calib["P2"], 0.8)[0]])
-    both = align_depth(twice, *args, occlusion=True)
-    assert np.abs(both.boxes[:, 2] - truth[0, 2]).max() < 0.3
-
-
 # ---------------------------------------------------------------------- in the detector
 
 def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
@@ -251,11 +232,14 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
     monkeypatch.setattr(TLNet, "align", fake_align)
     for mode in ("stereo", "mono"):
         torch.manual_seed(0)
-        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align_rescore on: sqrt(score * 1)
+        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align.rescore on: sqrt(score * 1)
         model = TLNet(cfg.model).eval()
         inp = make_input(frame, cfg.model)
         plain = model.predict(inp)
         model.cfg.stereo_align = True
+        # no second NMS and no vote (tested below): they could merge the untrained model's moved
+        # boxes, and the vote recomputes each box as (s * b) / s, not always b to the last bit
+        model.cfg.align.nms_iou, model.cfg.align.vote_iou = 1.0, 0.0
         aligned = model.predict(inp)
         assert len(plain["boxes"]) > 0
         if mode == "mono":  # nothing to align with
@@ -287,19 +271,22 @@ def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monke
     monkeypatch.setattr(TLNet, "align", lambda self, boxes, inp, labels=None: type("R", (), {"boxes": boxes.copy(),
                                                                                "contrast": contrast})())
     model.cfg.stereo_align = True
-    model.cfg.align_nms_iou = 1.0  # no second NMS here (tested below)
+    # no second NMS and no vote here (tested below): the vote recomputes even a box that no
+    # other overlaps, as (s * b) / s, which need not give b back to the last bit, and the
+    # untrained model's scores differ in their last bits from one CPU to another
+    model.cfg.align.nms_iou, model.cfg.align.vote_iou = 1.0, 0.0
     out = model.predict(inp)
     expect = np.sqrt(plain["scores"] * np.maximum(contrast, 1e-3))  # the geometric mean
     order = np.argsort(-expect, kind="stable")
     assert np.allclose(out["scores"], expect[order])
     assert np.array_equal(out["boxes"], plain["boxes"][order])
     assert np.array_equal(out["boxes"][-1], plain["boxes"][0])
-    model.cfg.align_rescore = False
+    model.cfg.align.rescore = False
     assert np.array_equal(model.predict(inp)["scores"], plain["scores"])
 
 
 def test_detector_align_uses_the_input_pair_and_config():
-    cfg = make_config("cpu", ["model.align_steps=21", "model.align_range=1.5"], mode="stereo").model
+    cfg = make_config("cpu", ["model.align.steps=21", "model.align.range=1.5"], mode="stereo").model
     boxes = np.array([[-3.0, 0, 12.0, 1.5, 1.6, 3.9, 0.4], [2.5, 0, 20.0, 1.55, 1.7, 4.2, -1.3]])
     scene = make_scene(["Car"] * 2, boxes, place_on_plane=True, seed=4)
     fr = render_scene(scene, 1242, 375)
@@ -317,14 +304,17 @@ def test_detector_align_uses_the_input_pair_and_config():
 
 
 def test_config_keys():
-    cfg = make_config("cpu", ["model.stereo_align=true", "model.align_steps=21"])
-    assert cfg.model.stereo_align is True and cfg.model.align_steps == 21
+    cfg = make_config("cpu", ["model.stereo_align=true", "model.align.steps=21"])
+    assert cfg.model.stereo_align is True and cfg.model.align.steps == 21
     assert make_config("paper").model.stereo_align is False
-    with pytest.raises(TLNetError, match="model.align_steps"):
-        make_config("cpu", ["model.align_steps=2"])
+    with pytest.raises(TLNetError, match="model.align.steps"):
+        make_config("cpu", ["model.align.steps=2"])
+    # the old flat keys still set the same fields
+    old = make_config("cpu", ["model.align_steps=11", "model.align_vote_iou=0.3"])
+    assert (old.model.align.steps, old.model.align.vote_iou) == (11, 0.3)
     from tlnet.config import check_inference_overrides
 
-    check_inference_overrides(["model.stereo_align=false", "model.align_range=3"])  # no error
+    check_inference_overrides(["model.stereo_align=false", "model.align.range=3", "model.align_range=3"])  # no error
 
 
 def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
@@ -344,7 +334,7 @@ def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
     model.cfg.stereo_align = True
     out = model.predict(inp)
     assert len(out["boxes"]) == 1 and out["scores"][0] == pytest.approx(np.sqrt(plain["scores"][0]))  # contrast 1
-    model.cfg.align_nms_iou = 1.0
+    model.cfg.align.nms_iou = 1.0
     assert len(model.predict(inp)["boxes"]) == len(plain["boxes"])
 
 
@@ -384,10 +374,10 @@ def test_voting_after_the_alignment_by_hand(scene, monkeypatch):
 
     monkeypatch.setattr(TLNet, "align", met)
     model.cfg.stereo_align = True
-    model.cfg.align_nms_iou, model.cfg.align_vote_iou = 0.01, 0.0
+    model.cfg.align.nms_iou, model.cfg.align.vote_iou = 0.01, 0.0
     alone = model.predict(inp)
     assert len(alone["boxes"]) == 1 and alone["boxes"][0, 2] == pytest.approx(plain["boxes"][0, 2])
-    model.cfg.align_vote_iou = 0.01  # every box of the class overlaps the kept one
+    model.cfg.align.vote_iou = 0.01  # every box of the class overlaps the kept one
     voted = model.predict(inp)
     # the boxes of the top one's class all lie within 0.1 * (n - 1) m: all overlap it
     same = plain["labels"] == plain["labels"][0]

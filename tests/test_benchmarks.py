@@ -1,9 +1,13 @@
-"""Helpers of the benchmark scripts that their figures rest on."""
+"""Helpers of the benchmark scripts that their figures rest on, and the scripts' shared
+arguments (benchmarks/common.py)."""
 
 from __future__ import annotations
 
+import ast
 import importlib.util
+import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -12,8 +16,13 @@ from tlnet.data.synth import make_calib
 from tlnet.geometry import project_box3d_to_2d, stereo_baseline
 
 
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
 def _load(name):
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    if str(BENCH) not in sys.path:  # the scripts import benchmarks/common.py, as when run
+        sys.path.insert(0, str(BENCH))
+    path = BENCH / f"{name}.py"
     spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -135,7 +144,6 @@ def test_error_breakdown_makes_each_field_true_on_its_own():
     assert dets[0].boxes[0, 6] == pytest.approx(0.2 + np.pi / 2)  # the detections given are left as they were
 
 
-
 def test_error_breakdown_of_another_class_leaves_the_cars_alone():
     # 50 frames, a car and a pedestrian each; the pedestrian's detection is 0.5 m too far
     # (BEV IoU (0.66 - 0.5) / (0.66 + 0.5) = 0.14 < 0.5), the car's is turned 90 degrees.
@@ -176,39 +184,6 @@ def test_error_breakdown_of_another_class_leaves_the_cars_alone():
     assert eb.breakdown(gts, far, "bev", "0.5", cls="Pedestrian")["true depth"] == 0.0
     assert eb.breakdown(gts, far, "bev", "0.5", cls="Pedestrian", radius=1.6)["true depth"] > 90
 
-def test_refinement_mix_counts_the_truths_and_their_copies(scene):
-    # two cars; every truth matches itself (IoU 1). Copies not moved (shift 0) differ in size
-    # by at most 10 % on each axis: axis-aligned BEV IoU >= 0.9^2 = 0.81 (smaller) or
-    # 1 / 1.1^2 = 0.83 (larger), above refine_pos_iou 0.6, so each is a positive: 1 + 3 a car
-    import torch
-
-    from tlnet.config import make_config
-    from tlnet.data.dataset import KittiDataset
-    from tlnet.model.detector import TLNet, make_input
-
-    mix = _load("rpn_sample_mix")
-    for copies, per_car in ((0, 1), (3, 4)):
-        cfg = make_config("tiny", [f"model.refine_gt_copies={copies}", "model.refine_gt_shift=0",
-                                   "model.refine_pos_iou=0.6", "model.refine_neg_iou=0.5"])
-        torch.manual_seed(0)
-        model = TLNet(cfg.model).eval()
-        inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
-        with torch.no_grad():
-            _, feat, obj = model.features([inp])
-            anchors, labels = model.select_anchors(torch.softmax(obj[0], 0)[1].numpy(), inp, with_classes=True)
-            counts = mix.refine_counts(model, inp, anchors, labels, feat, np.random.default_rng(0))
-            props = model.training_proposals(anchors, labels, model.project_rois(anchors, inp), model.rpn_map(feat), inp)
-        objects, from_rpn, truths, batch_pos, near_miss, centred, batch_neg = counts[0]
-        assert objects == 2 and truths == 2 * per_car
-        assert batch_pos == min(from_rpn + truths, cfg.model.refine_batch * cfg.model.refine_pos_fraction)
-        assert 0 < batch_neg <= cfg.model.refine_batch - batch_pos
-        assert 0 <= near_miss <= from_rpn + truths + len(anchors)
-        # centred negatives: the negatives (the copies, unshifted, are all positives) whose
-        # BEV centre is within 0.3 m of either car
-        boxes, _, neg, _ = model.match_refine(props, inp.gt_boxes, np.random.default_rng(0), inp.gt_labels)
-        d = np.hypot(boxes[:, None, 0] - inp.gt_boxes[None, :, 0], boxes[:, None, 2] - inp.gt_boxes[None, :, 2])
-        assert centred == (neg & (d.min(axis=1) <= 0.3)).sum()
-
 
 def test_top_detections_tells_what_each_detection_lies_on():
     # one frame: a pedestrian at (3, 10) and a car at (-4, 12); pedestrian detections, best
@@ -234,7 +209,7 @@ def test_post_align_applies_the_detector_s_nms_and_vote_by_hand():
     from tlnet.data.kitti import Objects
     from tlnet.inference import to_objects
 
-    post_align = _load("post_align").post_align
+    post_align = _load("stereo_align").post_align
     P2 = make_calib()["P2"]
     # two cars 0.4 m apart in depth (BEV IoU 0.814, yaw pi/2: the length along z), scores 0.2
     # and 0.6, and a pedestrian on the better car's spot
@@ -255,40 +230,248 @@ def test_post_align_applies_the_detector_s_nms_and_vote_by_hand():
     assert len(post_align(Objects(score=np.zeros(0)), P2, (1242, 375), 0.5, 0.8)) == 0
 
 
-def test_class_probe_table_by_hand():
-    cp = _load("class_probe")
-    assert cp.band_names([20.0, 35.0]) == ["0-20 m", "20-35 m", "35+ m"]
-    # two cyclists near (one called a cyclist, one a pedestrian), one far, called background
-    rows = {("Cyclist", 0): np.array([[0.1, 0.1, 0.2, 0.6], [0.1, 0.1, 0.5, 0.3]]),
-            ("Cyclist", 2): np.array([[0.7, 0.1, 0.1, 0.1]])}
-    lines = cp.table(rows, ["Car", "Pedestrian", "Cyclist"], [20.0, 35.0])
-    assert lines[0] == "| true class, depth | boxes | p(bg) | p(Car) | p(Pedestrian) | p(Cyclist) | argmax right |"
-    assert lines[2] == "| Cyclist, 0-20 m | 2 | 0.10 | 0.10 | 0.35 | 0.45 | 50 % |"
-    assert lines[3] == "| Cyclist, 35+ m | 1 | 0.70 | 0.10 | 0.10 | 0.10 | 0 % |"
-    # all bands: the three boxes' mean, one of three right; no Car row without cars
-    assert lines[4] == "| Cyclist, all | 3 | 0.30 | 0.10 | 0.27 | 0.33 | 33 % |"
-    assert len(lines) == 5
+@pytest.fixture
+def one_thread():
+    """Torch on one thread for the test (two threads on two busy cores run a tiny model 20x slower)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
-def test_class_probe_reads_each_true_box_once(scene):
-    # the two-car scene: one softmax row per labelled car, each a distribution
+def test_benchmarks_are_few_and_each_says_how_it_is_run_and_what_it_prints():
+    # one entry per question (at most 14 scripts; common.py is a module), each opening with its
+    # command line and what it prints, none naming an option that was removed or renamed
+    from tlnet.config import MOVED_KEYS, REMOVED_KEYS
+
+    scripts = sorted(p for p in BENCH.iterdir() if p.suffix in (".py", ".sh") and p.name != "common.py")
+    assert 0 < len(scripts) <= 14
+    gone = [k.split(".", 1)[1] for k in (*REMOVED_KEYS, *MOVED_KEYS)] + [
+        "match_rpn", "match_refine", "model.sample_rpn", "model.depth_jitter", "gt_copies", "refine_again"]
+    for path in scripts:
+        text = path.read_text()
+        if path.suffix == ".py":
+            doc = ast.get_docstring(ast.parse(text)) or ""
+        else:
+            doc = "\n".join(line for line in text.splitlines()[1:] if line.startswith("#"))
+        assert f"benchmarks/{path.name}" in doc and "print" in doc.lower(), path.name
+        assert [g for g in gone if g in text] == [], path.name
+
+
+def test_common_is_plain_stdlib_and_tlnet_and_parses_the_shared_arguments():
+    # gpu_check.py runs on a bare GPU machine: what it may import must need nothing else
+    tree = ast.parse((BENCH / "common.py").read_text())
+    roots = {(a.name if isinstance(n, ast.Import) else n.module).split(".")[0]
+             for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) for a in n.names}
+    assert roots <= set(sys.stdlib_module_names) | {"tlnet"}, roots
+    common = _load("common")
+    ap = common.parser("doc")
+    common.add_data(ap)
+    common.add_split(ap, "train")
+    common.add_frames(ap, 16)
+    common.add_threads(ap)
+    common.add_checkpoint(ap)
+    common.add_preset(ap)
+    common.add_modes(ap)
+    common.add_sets(ap)
+    common.add_json(ap)
+    common.add_classes(ap, "Car,Pedestrian")
+    a = ap.parse_args(["--data", "D"])
+    assert (a.data, a.split, a.frames, a.threads, a.checkpoint, a.preset, a.modes, a.overrides, a.json,
+            a.classes) == ("D", "train", 16, 0, None, "cpu", ["stereo"], [], None, ["Car", "Pedestrian"])
+    a = ap.parse_args(["--data", "D", "--mode", "mono", "--set", "model.align.range=3", "--set", "train.seed=1",
+                       "--frames", "4", "--classes", "Cyclist,", "--json", "o.json"])
+    assert a.modes == ["mono"] and a.overrides == ["model.align.range=3", "train.seed=1"]
+    assert a.frames == 4 and a.classes == ["Cyclist"] and a.json == "o.json"
+    assert ap.parse_args(["--data", "D", "--modes", "mono,stereo"]).modes == ["mono", "stereo"]
+    with pytest.raises(SystemExit):
+        ap.parse_args([])  # --data is required
+    assert common.comma_list(float)("-2,0.5,,1") == [-2.0, 0.5, 1.0]
+    with pytest.raises(Exception, match="comma-separated list of float"):
+        common.comma_list(float)("1,x")
+    assert common.set_args(["a.b=1", "c.d=x"]) == ["--set", "a.b=1", "--set", "c.d=x"]
+    assert common.set_args([]) == []
+
+
+def test_train_speed_wall_runs_each_tree_s_tlnet_train_and_prints_the_speed_up(monkeypatch, capsys, tmp_path):
+    ts = _load("train_speed")
+    a = ts.parse_args(["--data", "D"])
+    assert a.modes == ["stereo"] and not a.wall and a.sizes is None and a.overrides == []
+    a = ts.parse_args(["--data", "D", "--wall", "--base-src", "B", "--threads", "2", "--set", "train.seed=1"])
+    assert a.modes == ["stereo", "mono"] and a.overrides == ["train.seed=1", "train.threads=2"]
+    assert ts.parse_args(["--data", "D", "--sizes", "416x128,832X256"]).sizes == [(416, 128), (832, 256)]
+    for bad in (["--wall"], ["--base-src", "B"], ["--wall", "--base-src", "B", "--breakdown"], ["--sizes", "416"]):
+        with pytest.raises(SystemExit):
+            ts.parse_args(["--data", "D"] + bad)
+    # the command of one process: this interpreter, PYTHONPATH at the tree, every --set passed on
+    seen = []
+    monkeypatch.setattr(ts.subprocess, "run", lambda cmd, env, check, stdout: seen.append((cmd, env["PYTHONPATH"])))
+    assert ts.timed_train(Path("/base/src"), "/d", "val", "tiny", "mono", ["train.seed=1"], Path("/o")) >= 0
+    assert seen == [([sys.executable, "-c", ts.LAUNCH, "train", "--data", "/d", "--split", "val", "--mode", "mono",
+                      "--preset", "tiny", "--out", "/o", "--no-progress", "--set", "train.seed=1"], "/base/src")]
+    # the table: the base first, then this tree; 30 s against 20 s is a speed-up of 1.50
+    runs = []
+
+    def fake(src, data, split, preset, mode, sets, out):
+        out.mkdir()
+        runs.append((src, mode))
+        return 30.0 if src == Path(tmp_path).resolve() else 20.0
+    monkeypatch.setattr(ts, "timed_train", fake)
+    ts.wall(ts.parse_args(["--data", "D", "--wall", "--base-src", str(tmp_path), "--modes", "mono"]))
+    assert runs == [(Path(tmp_path).resolve(), "mono"), (ts.HERE, "mono")]
+    assert capsys.readouterr().out.splitlines()[-1] == "| mono | 30 | 20 | 1.50x |"
+
+
+def test_inference_cost_swaps_the_fusion_interleaved_and_puts_it_back():
+    ic = _load("inference_cost")
+    a, _ = ic.parse_args(["--data", "D"])
+    assert a.frames == 20 and a.variant == [] and not a.fusion_swap
+    a, _ = ic.parse_args(["--data", "D", "--checkpoint", "C", "--variant", "v:model.align.range=3"])
+    assert a.frames == 0  # all frames for a variant table
+    for bad in (["--variant", "v:x=1"], ["--fusion-swap"], ["--checkpoint", "C", "--variant", "v:", "--fusion-swap"]):
+        with pytest.raises(SystemExit):
+            ic.parse_args(["--data", "D"] + bad)
+    assert ic.parse_variant("al:model.stereo_align=true,model.align.range=3") == \
+        ("al", ["model.stereo_align=true", "model.align.range=3"])
+    assert ic.parse_variant("default") == ("default", [])
+    assert [ic.low_iou(c) for c in ("Car", "Pedestrian", "Cyclist")] == ["0.3", "0.25", "0.25"]
+
+    class Stub:  # records which fusion each predict ran with
+        def __init__(self):
+            self.cfg = SimpleNamespace(fusion_rpn="add", fusion_refine="add")
+            self.calls = []
+
+        def predict(self, inp):
+            self.calls.append((self.cfg.fusion_rpn, self.cfg.fusion_refine, inp))
+
+    model = Stub()
+    times = ic.swap_fusion(model, [0, 1, 2], repeat=2)
+    both = lambda f: [(f, f, k) for k in range(3)]  # noqa: E731
+    assert model.calls == [("add", "add", 0)] + (both("reweight") + both("add")) * 2  # warm-up, then interleaved
+    assert sorted(times) == ["add", "reweight"] and all(len(v) == 2 and min(v) >= 0 for v in times.values())
+    assert (model.cfg.fusion_rpn, model.cfg.fusion_refine) == ("add", "add")
+
+
+def test_inference_cost_variant_takes_today_s_keys_and_refuses_removed_ones(scene, one_thread):
     import torch
 
     from tlnet.config import make_config
     from tlnet.data.dataset import KittiDataset
-    from tlnet.evaluation.kitti import objects_in_difficulty
-    from tlnet.model.detector import TLNet
+    from tlnet.errors import TLNetError
+    from tlnet.model.detector import TLNet, make_input
 
-    cp = _load("class_probe")
-    cfg = make_config("tiny", ["model.refine_geometry=true", "model.refine_context=2"])
+    ic = _load("inference_cost")
+    cfg = make_config("tiny")
     torch.manual_seed(0)
     model = TLNet(cfg.model).eval()
     ds = KittiDataset(scene, "train", stereo=True)
-    rows = cp.probe(model, cfg, ds, 1, [20.0, 35.0])
-    cars = ds[0].labels.of_type("Car")
-    want = objects_in_difficulty(cars, "moderate").sum()
-    assert want > 0 and sum(len(v) for v in rows.values()) == want
-    for (c, band), p in rows.items():
-        assert c == "Car" and p.shape[1] == 2 and np.allclose(p.sum(1), 1.0, atol=1e-5)
-        z = cars.boxes[objects_in_difficulty(cars, "moderate"), 2]
-        assert (np.searchsorted([20.0, 35.0], z, side="right") == band).sum() == len(p)
+    frames = [ic.Scored(ds[0].labels, ds[0].P2, ds[0].image_size)]
+    inputs = ic.LazyInputs(ds, 1, cfg.model)
+    assert len(inputs) == 1 and inputs[0].P2.shape == (3, 4)
+    with pytest.raises(IndexError):
+        inputs[1]
+    row = ic.run_variant(model, frames, inputs, ["model.align.vote_iou=0.3", "model.align_range=3"], cfg)
+    assert model.cfg.align.vote_iou == 0.3 and model.cfg.align.range == 3.0  # the old key lands at its new place
+    assert cfg.model.align.vote_iou == 0.5 and cfg.model.align.range == 2.0  # the base config is left alone
+    r = row["Car"]
+    assert r["ms"] > 0 and r["anchors"] > 0  # timings only; the APs of an untrained model are no figure
+    assert all(0 <= r[k] <= 100 for k in ("3d03", "3d", "bev", "bev40", "loc"))
+    for bad in ("model.refine_iterate=score", "model.final_vote_iou=0.5", "model.refine_pos_iou=0.5"):
+        with pytest.raises(TLNetError):  # removed, and not an inference setting
+            ic.run_variant(model, frames, inputs, [bad], cfg)
+
+
+def test_stereo_align_benchmark_searches_as_the_detector_does(scene, one_thread):
+    # the benchmark's align_depth call takes the config's align section as TLNet.align does: the
+    # same search (the scene's left and right textures are drawn apart, so no box moves; the
+    # candidate depths show the settings: 21 spanning +-max(range 3 m, 0.1 z), z = 16 and 26 m)
+    import torch
+
+    from tlnet.config import make_config
+    from tlnet.data.dataset import KittiDataset
+    from tlnet.geometry import slide_along_ray
+    from tlnet.model.alignment import align_depth, surface_fractions
+    from tlnet.model.detector import TLNet, make_input
+
+    bench = _load("stereo_align")
+    cfg = make_config("tiny", ["model.align.range=3", "model.align.steps=21", "model.align.yaws=4"])
+    assert bench.align_settings(cfg.model) == {"range_m": 3.0, "range_frac": 0.1, "steps": 21, "yaws": 4,
+                                               "yaw_gain": 0.1}
+    assert bench.align_settings(cfg.model, yaws=0)["yaws"] == 0
+    frame = KittiDataset(scene, "train", stereo=True)[0]
+    inp = make_input(frame, cfg.model)
+    boxes = slide_along_ray(frame.labels.boxes, frame.P2, 1.0)
+    with torch.no_grad():
+        mine = align_depth(boxes, inp.images[0], inp.images[1], frame.P2, frame.P3, frame.image_size,
+                           **bench.align_settings(cfg.model), surface=surface_fractions(["Car"] * len(boxes)))
+        theirs = TLNet(cfg.model).align(boxes, inp)
+    for field in ("boxes", "shifts", "cost", "moved", "contrast"):
+        np.testing.assert_array_equal(getattr(mine, field), getattr(theirs, field))
+    assert mine.shifts.shape == (2, 21)
+    np.testing.assert_allclose(np.ptp(mine.shifts, axis=1), [6.0, 6.0])
+    a = bench.parse_args(["--data", "D", "--results", "R", "--nms", "1,0.5", "--vote", "0"])
+    assert (a.results, a.nms, a.vote, a.classes, a.shifts[0]) == ("R", [1.0, 0.5], [0.0], ["Car"], -2.0)
+
+
+def test_synth_vs_real_plane_heights_and_fit_by_hand(tmp_path):
+    from tlnet.data.kitti import Objects, format_plane, write_labels
+
+    svr = _load("synth_vs_real")
+    # b uniform in [8, 12]: z = 10 -> (1/4) * integral_8^10 (10 - b)^2 db = 2/3; z = 20 (beyond every
+    # break) -> var(b) + (20 - 10)^2 = 16/12 + 100; z = 5 (before them) -> 0 (the mean over 2,001
+    # breaks, both ends included, is within 1/1000 of the integral)
+    np.testing.assert_allclose(svr.beyond_break_sq(np.array([10.0, 20.0, 5.0]), 8, 12), [2 / 3, 16 / 12 + 100, 0],
+                               rtol=1.5e-3)
+    # heights drawn exactly from the model: +-0.1 m within 30 m, and beyond it +-sqrt(0.1^2 + g^2 E)
+    far = np.array([40.0, 40.0, 60.0, 60.0])
+    g = 0.004
+    dev = np.sqrt(0.01 + g ** 2 * svr.beyond_break_sq(far, 8, 35)) * np.array([1, -1, 1, -1])
+    z = np.r_[10.0, 10.0, 20.0, 20.0, far]
+    h = np.r_[0.1, -0.1, 0.1, -0.1, dev]
+    sigma_h, fitted = svr.fit_plane_error(z, h, 8, 35)
+    assert sigma_h == pytest.approx(0.1) and fitted == pytest.approx(g)
+    # a box 0.1 m above the plane y = 1.65 (camera y points down), one on it; DontCare and a frame
+    # without a planes file are left out
+    root = tmp_path / "training"
+    for d in ("planes", "label_2"):
+        (root / d).mkdir(parents=True)
+    n = dict(truncated=np.zeros(3), occluded=np.zeros(3, np.int64), alpha=np.zeros(3), box2d=np.zeros((3, 4)))
+    boxes = np.array([[0.0, 1.55, 12.0, 1.5, 1.6, 3.9, 0.0], [2.0, 1.65, 35.0, 1.5, 1.6, 3.9, 0.0],
+                      [0.0, 0.0, 5.0, 1.0, 1.0, 1.0, 0.0]])
+    for fid in ("000000", "000001"):
+        write_labels(root / "label_2" / f"{fid}.txt", Objects(types=["Car", "Car", "DontCare"], boxes=boxes, **n))
+    (root / "planes" / "000000.txt").write_text(format_plane([0, -1, 0, 1.65]))
+    z, h, frames = svr.heights(root)
+    np.testing.assert_allclose(z, [12.0, 35.0])
+    np.testing.assert_allclose(h, [0.1, 0.0], atol=1e-9)
+    assert [f[:3] for f in frames] == [("000000", 2, 1.65)] and frames[0][3] == pytest.approx(0.05)
+    a = svr.parse_args(["planes", "--fit-break", "5,20"])
+    assert (a.command, a.fit_break) == ("planes", [5.0, 20.0])
+    with pytest.raises(SystemExit):
+        svr.parse_args(["planes", "--fit-break", "5"])
+
+
+def test_synth_vs_real_contact_sheet_counts_and_sizes(scene, tmp_path, capsys):
+    # the two-car scene: two frames of the same two cars, (h, w, l) 1.5 1.6 3.9 and 1.5 1.7 4.1
+    from PIL import Image
+
+    svr = _load("synth_vs_real")
+    out = tmp_path / "sheet.png"
+    svr.main(["crops", "--data", str(scene), "--split", "train", "--out", str(out), "--classes", "Car,Cyclist",
+              "--per-class", "3", "--row-height", "40"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "Car: 4 objects in 2 frames; mean (h, w, l) 1.50 1.65 4.00 m"
+    assert lines[1] == "Cyclist: 0 objects in 2 frames; mean (h, w, l) nan nan nan m"
+    assert Image.open(out).height == 2 * (40 + 14 + 8)  # one row per class
+
+
+def test_scale_speed_reads_the_training_summary_and_its_layouts():
+    ss = _load("scale_speed")
+    m = ss.LINE.search("...\ntrained 40 iterations in 5 s (8.000 it/s, 16.000 frames/s); checkpoint: x")
+    assert m.groups() == ("40", "5", "8.000", "16.000")
+    assert ss.parse_layout("2x3") == (2, 3) and ss.parse_layout("1X1") == (1, 1)
+    for bad in ("1x0", "2", "axb"):
+        with pytest.raises(ValueError):
+            ss.parse_layout(bad)

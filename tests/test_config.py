@@ -1,10 +1,12 @@
 import dataclasses
+import functools
 import re
 
 import pytest
 
-from tlnet.config import (LEGACY_VALUES, PRESETS, RULES, Config, ModelConfig, TrainConfig, apply_inference_overrides,
-                          config_from_dict, make_config, validate)
+from tlnet.config import (LEGACY_VALUES, MOVED_KEYS, PRESETS, REMOVED_IN, REMOVED_KEYS, RULES, Config, ModelConfig,
+                          TrainConfig, apply_inference_overrides, canonical_key, config_from_dict, config_items, make_config,
+                          validate)
 from tlnet.errors import TLNetError
 
 
@@ -103,10 +105,10 @@ BAD_VALUES = [
     ("model.rpn_channels=0", "model.rpn_channels must be an integer >= 1"),
     ("model.image_width=0", "model.image_width must be a multiple of 32"),
     ("model.image_height=-64", "model.image_height must be a multiple of 32"),
-    ("model.objectness_radius=0", "model.objectness_radius must be a number > 0"),
-    ("model.objectness_box_fraction=0.6", "model.objectness_box_fraction must be in [0, 0.5]"),
-    ("model.objectness_threshold=1.5", "model.objectness_threshold must be in [0, 1]"),
-    ("model.objectness_fallback=-0.1", "model.objectness_fallback must be in [0, 1]"),
+    ("model.objectness.radius=0", "model.objectness.radius must be a number > 0"),
+    ("model.objectness.box_fraction=0.6", "model.objectness.box_fraction must be in [0, 0.5]"),
+    ("model.objectness.threshold=1.5", "model.objectness.threshold must be in [0, 1]"),
+    ("model.objectness.fallback=-0.1", "model.objectness.fallback must be in [0, 1]"),
     ("model.max_anchors=0", "model.max_anchors must be an integer >= 1"),
     ("model.rpn_roi_size=0", "model.rpn_roi_size must be an integer >= 1"),
     ("model.refine_roi_size=0", "model.refine_roi_size must be an integer >= 1"),
@@ -126,13 +128,12 @@ BAD_VALUES = [
     ("model.rpn_pre_nms=0", "model.rpn_pre_nms must be an integer >= 1"),
     ("model.final_topk=0", "model.final_topk must be an integer >= 1"),
     ("model.score_threshold=1.5", "model.score_threshold must be in [0, 1]"),
-    ("model.final_vote_iou=1.5", "model.final_vote_iou must be in [0, 1], got 1.5"),
-    ("model.align_vote_iou=-0.1", "model.align_vote_iou must be in [0, 1], got -0.1"),
-    ("model.refine_iterate=twice", "model.refine_iterate must be one of off, score, box, got 'twice'"),
+    ("model.align.vote_iou=-0.1", "model.align.vote_iou must be in [0, 1], got -0.1"),
+    ("model.align_vote_iou=-0.1", "model.align.vote_iou must be in [0, 1], got -0.1"),  # the old key
+    ("model.align.steps=2", "model.align.steps must be an integer >= 3"),
+    ("model.objectness.rule=box", "model.objectness.rule must be one of paper, official, got 'box'"),
     ("model.refine_jitter_copies=-1", "model.refine_jitter_copies must be an integer >= 0"),
     ("model.refine_depth_jitter=-0.5", "model.refine_depth_jitter must be a number >= 0"),
-    ("model.refine_gt_copies=-2", "model.refine_gt_copies must be an integer >= 0"),
-    ("model.refine_gt_shift=1.5", "model.refine_gt_shift must be in [0, 1], got 1.5"),
     ("model.coherence_pool=1,1,1", "model.coherence_pool must be 2 integers >= 1"),
     ("model.orientation=yaw", "model.orientation must be one of local, global, got 'yaw'"),
     ("train.lr=-1", "train.lr must be a number > 0, got -1.0"),
@@ -168,7 +169,7 @@ def test_every_bad_value_is_refused_naming_the_key(override, fragment):
         make_config("tiny", [override])
     message = str(err.value)
     assert fragment in message
-    assert message.startswith(override.split("=")[0] + " ")  # the key comes first
+    assert message.startswith(canonical_key(override.split("=")[0]) + " ")  # the key (today's name) comes first
     assert "\n" not in message
 
 
@@ -186,8 +187,8 @@ def test_every_preset_validates_and_survives_a_round_trip(preset, mode):
     "train.grad_clip=0", "train.weight_decay=0", "train.sgd_momentum=0", "train.seed=0", "train.threads=0",
     "train.workers=0", "train.stage_iters=0,0,1,0", "train.device=cpu", "train.device=cuda", "train.device=cuda:1",
     "train.device=auto", "model.rpn_pos_iou=0.4", "model.refine_neg_iou=0.6", "model.rpn_nms_iou=1",
-    "model.final_nms_iou=0", "model.score_threshold=0", "model.score_threshold=1", "model.objectness_threshold=0",
-    "model.objectness_box_fraction=0", "model.objectness_box_fraction=0.5", "model.refine_jitter_copies=0",
+    "model.final_nms_iou=0", "model.score_threshold=0", "model.score_threshold=1", "model.objectness.threshold=0",
+    "model.objectness.box_fraction=0", "model.objectness.box_fraction=0.5", "model.refine_jitter_copies=0",
     "model.refine_depth_jitter=0", "model.rpn_pos_fraction=1", "model.refine_pos_fraction=0",
     "model.classes=Pedestrian", "model.classes=Cyclist", "model.classes=Car,Pedestrian,Cyclist",
     "model.classes=Cyclist,Car", "model.anchor_lateral=-100,-50",
@@ -204,9 +205,51 @@ def test_rpn_and_refine_iou_may_meet():
 
 
 def test_every_field_has_a_rule():
-    keys = {f"model.{f.name}" for f in dataclasses.fields(ModelConfig)}
-    keys |= {f"train.{f.name}" for f in dataclasses.fields(TrainConfig)}
+    keys = {key for key, _ in config_items(make_config("paper"))}
     assert set(RULES) == keys
+    # the components' own fields are there, and no component appears as a setting itself
+    assert {"model.align.vote_iou", "model.objectness.threshold"} <= keys
+    assert not keys & {"model.align", "model.objectness"}
+
+
+def test_the_model_config_stays_lean():
+    # options that were measured and not adopted leave the code (docs/experiments.md); the
+    # stereo alignment and the objectness filter keep their settings in their own dataclasses
+    assert len(dataclasses.fields(ModelConfig)) <= 55
+    assert len(dataclasses.fields(TrainConfig)) <= 20
+
+
+@pytest.mark.parametrize("key", sorted(REMOVED_KEYS))
+def test_a_removed_option_is_refused_naming_the_last_commit_that_has_it(key):
+    value = {bool: "true", int: "2", float: "0.3", str: "score"}[type(REMOVED_KEYS[key])]
+    with pytest.raises(TLNetError) as err:
+        make_config("tiny", [f"{key}={value}"])
+    assert str(err.value) == (f"'{key}' was removed (tried, not adopted: docs/experiments.md); the last commit "
+                              f"that has it is {REMOVED_IN}")
+
+
+def test_a_checkpoint_holding_a_removed_option_loads_only_at_its_old_default():
+    d = make_config("tiny").to_dict()
+    for key, off in REMOVED_KEYS.items():
+        d["model"][key.split(".", 1)[1]] = off
+    assert config_from_dict(d) == make_config("tiny")  # every removed key at its "off" value: dropped
+    d["model"]["refine_iterate"] = "score"
+    with pytest.raises(TLNetError) as err:
+        config_from_dict(d)
+    assert str(err.value) == ("checkpoint config sets model.refine_iterate='score': 'model.refine_iterate' was "
+                              f"removed (tried, not adopted: docs/experiments.md); the last commit that has it is "
+                              f"{REMOVED_IN}")
+
+
+def test_a_checkpoint_with_the_flat_keys_of_before_the_components_loads_them_in_place():
+    cfg = make_config("demo", ["model.align.vote_iou=0.3", "model.objectness.threshold=0.2"])
+    d = cfg.to_dict()
+    for component in ("align", "objectness"):
+        for k, v in d["model"].pop(component).items():
+            d["model"][f"{component}_{k}"] = list(v) if isinstance(v, tuple) else v
+    assert config_from_dict(d) == cfg
+    assert set(MOVED_KEYS.values()) == {k for k, _ in config_items(cfg) if k.startswith(("model.align.",
+                                                                                          "model.objectness."))}
 
 
 # Numeric fields for which a large negative value can be valid, and why.
@@ -215,21 +258,24 @@ NEGATIVE_OK = {
 }
 
 
+def _set(cfg, key: str, value) -> None:
+    """Set a dotted key (``model.align.range``) on a Config, bypassing the override parser."""
+    *path, name = key.split(".")
+    setattr(functools.reduce(getattr, path, cfg), name, value)
+
+
 def _numeric_fields():
-    for section, cls in (("model", ModelConfig), ("train", TrainConfig)):
-        for f in dataclasses.fields(cls):
-            default = getattr(cls(), f.name)
-            entries = default if isinstance(default, tuple) else (default,)
-            if entries and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in entries):
-                yield section, f.name, default
+    for key, default in config_items(Config()):
+        entries = default if isinstance(default, tuple) else (default,)
+        if entries and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in entries):
+            yield key, default
 
 
 def test_walk_every_numeric_field_an_absurd_value_is_refused():
     """A field added later without a range in RULES fails here: each numeric field (or the
     first entry of a numeric tuple) set to -1e9 must be refused, unless NEGATIVE_OK."""
     walked = []
-    for section, name, default in _numeric_fields():
-        key = f"{section}.{name}"
+    for key, default in _numeric_fields():
         if key in NEGATIVE_OK:
             continue
 
@@ -237,22 +283,20 @@ def test_walk_every_numeric_field_an_absurd_value_is_refused():
             return -10 ** 9 if isinstance(x, int) else -1e9  # keep the type: test the range, not the type
         value = (absurd(default[0]),) + default[1:] if isinstance(default, tuple) else absurd(default)
         cfg = make_config("tiny")
-        setattr(getattr(cfg, section), name, value)
+        _set(cfg, key, value)
         with pytest.raises(TLNetError, match=re.escape(key)):
             validate(cfg)
         walked.append(key)
-    assert len(walked) > 50 and "model.dropout" in walked and "model.anchor_size" in walked
+    assert len(walked) > 50 and {"model.dropout", "model.anchor_size", "model.align.range"} <= set(walked)
 
 
 def test_walk_every_field_a_value_of_the_wrong_type_is_refused():
-    for section, cls in (("model", ModelConfig), ("train", TrainConfig)):
-        for f in dataclasses.fields(cls):
-            default = getattr(cls(), f.name)
-            wrong = 3 if isinstance(default, str) else "3"  # a string where a number, flag or tuple belongs
-            cfg = make_config("tiny")
-            setattr(getattr(cfg, section), f.name, wrong)
-            with pytest.raises(TLNetError, match=re.escape(f"{section}.{f.name} must be")):
-                validate(cfg)
+    for key, default in config_items(Config()):
+        wrong = 3 if isinstance(default, str) else "3"  # a string where a number, flag or tuple belongs
+        cfg = make_config("tiny")
+        _set(cfg, key, wrong)
+        with pytest.raises(TLNetError, match=re.escape(f"{key} must be")):
+            validate(cfg)
     # flags are not integers and integers are not flags
     cfg = make_config("tiny")
     cfg.model.batchnorm = 1
@@ -281,13 +325,14 @@ def test_inference_overrides_are_validated():
     cfg = make_config("tiny")
     apply_inference_overrides(cfg, ["model.score_threshold=1", "train.precision=bf16"])
     assert cfg.model.score_threshold == 1.0 and cfg.train.precision == "bf16"
-    # the second refinement pass and box voting are inference settings (off by default, but the
-    # voting after the stereo alignment)
+    # the alignment's settings are inference settings, by their new keys and their old ones
     cfg = make_config("tiny")
-    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou, cfg.model.align_vote_iou) == ("off", 0.0, 0.5)
-    apply_inference_overrides(cfg, ["model.refine_iterate=score", "model.final_vote_iou=0.5",
-                                    "model.align_vote_iou=0.3"])
-    assert (cfg.model.refine_iterate, cfg.model.final_vote_iou, cfg.model.align_vote_iou) == ("score", 0.5, 0.3)
+    assert (cfg.model.align.vote_iou, cfg.model.objectness.threshold) == (0.5, 0.3)
+    apply_inference_overrides(cfg, ["model.align.vote_iou=0.3", "model.objectness_threshold=0.2",
+                                    "model.align_steps=11"])
+    assert (cfg.model.align.vote_iou, cfg.model.objectness.threshold, cfg.model.align.steps) == (0.3, 0.2, 11)
+    with pytest.raises(TLNetError, match="'model.objectness.rule' cannot change at inference"):
+        apply_inference_overrides(make_config("tiny"), ["model.objectness.rule=official"])
     cfg.train.lr = -1.0  # even without overrides the config is checked
     with pytest.raises(TLNetError, match="train.lr"):
         apply_inference_overrides(cfg, [])

@@ -71,7 +71,7 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     # no voting after the alignment (it averages the aligned boxes; tested on its own): each
     # aligned detection below is then one of the stereo model's, moved
     args = ["demo", "--out", str(out), "--frames", "6", "--no-progress"] + \
-        sum((["--set", s] for s in TOY + ["model.align_vote_iou=0"]), [])
+        sum((["--set", s] for s in TOY + ["model.align.vote_iou=0"]), [])
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "AP_3D IoU=0.5" in printed and "| mono |" in printed and "| stereo |" in printed

@@ -75,10 +75,10 @@ def test_detect_set_reaches_the_model_and_refuses_training_keys(scene, checkpoin
     load = inference.load_model
     monkeypatch.setattr(inference, "load_model", lambda *a, **k: seen.append(load(*a, **k)) or seen[-1])
     assert main(["detect"] + _pair(scene) + ["--checkpoint", str(checkpoints["stereo"]), "--set",
-                                             "model.stereo_align=true", "--set", "model.align_yaws=4",
+                                             "model.stereo_align=true", "--set", "model.align.yaws=4",
                                              "--out", str(tmp_path / "a")]) == 0
     cfg = seen[0][1].model
-    assert cfg.stereo_align is True and cfg.align_yaws == 4
+    assert cfg.stereo_align is True and cfg.align.yaws == 4
     _check_result(tmp_path / "a" / "000000.txt")
     # a setting the weights depend on is refused before anything is loaded or written
     assert main(["detect"] + _pair(scene) + ["--checkpoint", str(checkpoints["stereo"]), "--set",

@@ -15,6 +15,7 @@ from tlnet.model.anchors import (
     iou_bev_axis_aligned, objectness_targets, to_axis_aligned,
 )
 from tlnet.model.detector import TLNet, make_input
+from tlnet.model.matching import depth_jitter
 from tlnet.training import load_checkpoint_file, stage_of, train
 
 from conftest import CARS, P2_KITTI, write_two_car_scene
@@ -280,7 +281,7 @@ def test_perfect_objectness_keeps_an_anchor_for_every_car(scene):
     model = TLNet(cfg)
     inp = make_input(KittiDataset(scene, "train")[0], cfg)
     prob = objectness_targets(inp.gt_boxes, inp.gt_box2d, inp.P2, inp.image_size, model.input_size,
-                              cfg.objectness_rule, cfg.objectness_radius, cfg.objectness_box_fraction, CELL)
+                              cfg.objectness.rule, cfg.objectness.radius, cfg.objectness.box_fraction, CELL)
     kept = model.select_anchors(prob, inp)
     assert len(kept) <= cfg.max_anchors
     best = iou_bev_axis_aligned(to_axis_aligned(kept), to_axis_aligned(inp.gt_boxes)).max(axis=0)
@@ -327,12 +328,11 @@ def test_nms_topk_equals_full_nms_prefix():
     torch.testing.assert_close(nms_topk(boxes, scores, 0.3, 50), nms(boxes, scores, 0.3)[:50])
 
 
-# ------------------------------------------------------------------ depth correction (issue 15)
+# ------------------------------------------------------------------ depth correction
 def test_depth_jitter_slides_ground_truths_along_the_left_ray(scene):
     cfg = make_config("tiny", ["model.refine_jitter_copies=3", "model.refine_depth_jitter=2.0"])
-    model = TLNet(cfg.model)
     inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)
-    boxes, src = model.depth_jitter(inp.gt_boxes, inp, np.random.default_rng(0))
+    boxes, src = depth_jitter(cfg.model, inp.gt_boxes, inp.P2, np.random.default_rng(0))
     assert boxes.shape == (6, 7) and src.tolist() == [0, 0, 0, 1, 1, 1]
     dz = boxes[:, 2] - CARS[src, 2]
     assert np.all(np.abs(dz) <= 2.0) and np.all(np.abs(dz) > 0)
@@ -341,74 +341,8 @@ def test_depth_jitter_slides_ground_truths_along_the_left_ray(scene):
     uv0, _ = project_points(CARS[src, :3], P2_KITTI, return_depth=True)
     np.testing.assert_allclose(uv, uv0, atol=1e-6)
     np.testing.assert_array_equal(boxes[:, 3:], CARS[src, 3:])
-    none = TLNet(make_config("tiny", ["model.refine_jitter_copies=0"]).model)
-    assert len(none.depth_jitter(inp.gt_boxes, inp, np.random.default_rng(0))[0]) == 0
-
-
-class _TopOfRange:
-    """A generator stand-in whose every uniform draw is the top of its range."""
-
-    def uniform(self, lo, hi, size):
-        return np.broadcast_to(np.asarray(hi, float), np.atleast_1d(size)).copy()
-
-
-def test_gt_copies_move_each_box_in_its_own_frame_hand_computed():
-    # s = 0.25: along the heading by 0.25 x l = 1 m, across by 0.25 x w = 0.5 m, sizes x 1.1,
-    # heading + 15 degrees. ry = 0 (length along +x): x + 1, z + 0.5. ry = -pi/2 (heading +z):
-    # the length axis is +z, the width axis -x: x - 0.5, z + 1
-    model = TLNet(make_config("tiny", ["model.refine_gt_copies=2", "model.refine_gt_shift=0.25"]).model)
-    gt = np.array([[0.0, 1.6, 10.0, 1.5, 2.0, 4.0, 0.0],
-                   [0.0, 1.6, 20.0, 1.5, 2.0, 4.0, -np.pi / 2]])
-    out = model.gt_copies(gt, _TopOfRange())
-    assert out.shape == (4, 7)
-    np.testing.assert_allclose(out[:2, [0, 1, 2]], [[1.0, 1.6, 10.5]] * 2, atol=1e-12)
-    np.testing.assert_allclose(out[2:, [0, 1, 2]], [[-0.5, 1.6, 21.0]] * 2, atol=1e-12)
-    np.testing.assert_allclose(out[:, 3:6], np.tile([1.65, 2.2, 4.4], (4, 1)))
-    np.testing.assert_allclose(out[:, 6], [np.pi / 12] * 2 + [-np.pi / 2 + np.pi / 12] * 2)
-    np.testing.assert_array_equal(gt[1], [0.0, 1.6, 20.0, 1.5, 2.0, 4.0, -np.pi / 2])  # input untouched
-
-
-def test_gt_copies_join_the_refinement_proposals_only_when_asked(scene, monkeypatch):
-    # the refinement's match receives the proposals, the ground truths and then the copies;
-    # each copy lies within its bounds around its ground truth; 0 copies: nothing added and
-    # the same random draws as before the setting existed
-    import tlnet.model.detector as det
-
-    seen = []
-
-    def spy(boxes, gt, pos_iou, *args, **kw):
-        if "box_labels" not in kw:  # the refinement's call (the RPN's passes the anchor classes)
-            seen.append((boxes.copy(), gt.copy()))
-        return real(boxes, gt, pos_iou, *args, **kw)
-
-    real = det.match
-    monkeypatch.setattr(det, "match", spy)
-    ds = KittiDataset(scene, "train", stereo=True)
-    counts, losses = {}, {}
-    for copies in (0, 3):
-        cfg = make_config("tiny", ["model.refine_jitter_copies=0", f"model.refine_gt_copies={copies}",
-                                   "model.refine_gt_shift=0.2"])
-        torch.manual_seed(0)
-        model = TLNet(cfg.model)
-        model.train()
-        seen.clear()
-        out = model.forward_train(make_input(ds[0], cfg.model), 3, np.random.default_rng(0))
-        losses[copies] = {k: float(v.detach()) for k, v in out.items()}
-        (boxes, gt), = seen
-        counts[copies] = len(boxes)
-        if copies:
-            extra = boxes[-3 * len(gt):]
-            src = gt[np.repeat(np.arange(len(gt)), 3)]
-            # centre moved by at most 0.2 x (l, w) in the box's frame: within 0.2 x hypot(l, w)
-            shift = np.hypot(extra[:, 0] - src[:, 0], extra[:, 2] - src[:, 2])
-            assert np.all(shift <= 0.2 * np.hypot(src[:, 4], src[:, 5]) + 1e-9) and np.all(shift > 0)
-            np.testing.assert_array_equal(extra[:, 1], src[:, 1])
-            assert np.all(np.abs(extra[:, 3:6] / src[:, 3:6] - 1) <= 0.1 + 1e-12)
-        else:
-            np.testing.assert_array_equal(boxes[-len(gt):], gt)  # add_gt_proposals: the truths last
-    assert counts[3] == counts[0] + 3 * len(CARS)
-    # the RPN's losses come before any copy is drawn: identical
-    assert losses[3]["rpn_cls"] == losses[0]["rpn_cls"] and losses[3]["objectness"] == losses[0]["objectness"]
+    none = make_config("tiny", ["model.refine_jitter_copies=0"]).model
+    assert len(depth_jitter(none, inp.gt_boxes, inp.P2, np.random.default_rng(0))[0]) == 0
 
 
 def test_slid_copies_train_the_box_regression_whatever_their_iou(scene):
@@ -443,96 +377,6 @@ def test_box_voting_is_the_score_weighted_mean_of_overlapping_boxes():
     # above the pair's IoU (0.6) or below the second box's score, nobody else votes
     np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.65, min_score=0.05)[0], boxes[0])
     np.testing.assert_allclose(vote(boxes[[0]], boxes, scores, iou=0.55, min_score=0.3)[0], boxes[0])
-
-
-def test_box_voting_moves_the_detections_only_when_switched_on():
-    from tlnet.model.postprocess import detections
-
-    cfg = make_config("tiny").model
-    props = np.array([[0.0, 1.6, 10.0, 1.5, 1.6, 3.9, 0.0], [0.0, 1.6, 10.4, 1.5, 1.6, 3.9, 0.0]])
-    cls = torch.log(torch.tensor([[0.4, 0.6], [0.8, 0.2]]))
-    box, ori = torch.zeros(2, 6), torch.tensor([[1.0, 0.0], [1.0, 0.0]])
-    plain, s_plain, _ = detections(props, cls, box, ori, cfg)
-    assert len(plain) == 1 and plain[0, 2] == pytest.approx(10.0)  # the 0.2 box is suppressed
-    cfg.final_vote_iou = 0.5
-    voted, s_voted, _ = detections(props, cls, box, ori, cfg)
-    assert voted[0, 2] == pytest.approx(10.1) and s_voted[0] == pytest.approx(s_plain[0])
-
-
-@pytest.mark.parametrize("mode", ["mono", "stereo"])
-def test_a_second_refinement_pass_scores_the_boxes_it_outputs(scene, mode):
-    """refine_iterate: "score" outputs first-pass boxes, each with the score the head gives
-    that very box when it is cropped again; "box" moves them by the second pass's deltas;
-    "off" is the one pass of the paper."""
-    from tlnet.model.postprocess import refined_boxes
-
-    torch.manual_seed(0)
-    cfg = make_config("tiny", ["model.score_threshold=0", "model.objectness_threshold=0"], mode=mode).model
-    model = TLNet(cfg).eval()
-    inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg)
-    with torch.no_grad():
-        _, feat, _ = model.features(inp)
-        plain = model.predict(inp)
-        props = plain["proposals"]
-        first = refined_boxes(props, *model.run_head(model.refine, model.roi_features(feat, props, inp, "refine")), cfg)
-        cfg.refine_iterate = "score"
-        again = model.predict(inp)
-        cls, _, _ = model.run_head(model.refine, model.roi_features(feat, again["boxes"], inp, "refine"))
-        cfg.refine_iterate = "box"
-        moved = model.predict(inp)
-    assert len(props) > 1 and len(again["boxes"]) > 0
-    # the stage output: the first pass's boxes of every proposal, before any NMS (all modes)
-    for out in (plain, again, moved):
-        np.testing.assert_array_equal(out["refined_boxes"], first[0])
-        np.testing.assert_array_equal(out["refined_labels"], first[2])
-    for b in plain["boxes"]:  # "off": the plain detections are first-pass boxes too
-        assert np.abs(first[0] - b).max(axis=1).min() < 1e-9
-    # every output box is one of the first pass's boxes, scored by the head on that box
-    for b in again["boxes"]:
-        assert np.abs(first[0] - b).max(axis=1).min() < 1e-9
-    np.testing.assert_allclose(again["scores"], torch.softmax(cls, 1)[:, 1].double().numpy(), rtol=1e-5, atol=1e-6)
-    assert list(again["scores"]) == sorted(again["scores"], reverse=True)
-    # "box": moved off the first pass's boxes by the second pass's deltas, then NMS again
-    assert any(np.abs(first[0] - b).max(axis=1).min() > 1e-3 for b in moved["boxes"])
-    assert list(moved["scores"]) == sorted(moved["scores"], reverse=True)
-    extents = bev_extents(to_axis_aligned(moved["boxes"]))
-    overlap = iou_bev_axis_aligned(to_axis_aligned(moved["boxes"]), to_axis_aligned(moved["boxes"]))
-    assert len(extents) and (np.triu(overlap, 1) <= cfg.final_nms_iou).all()
-
-
-def test_the_second_pass_of_a_three_class_model_uses_each_box_s_own_class(scene):
-    """refine_iterate with 3 classes: each output box is its class's first-pass box, scored
-    ("score") by the second pass's probability of that class, or moved ("box") by that class's
-    second-pass deltas; checked against the head run by hand on the first pass's boxes."""
-    from tlnet.model.postprocess import class_rows, refined_boxes
-
-    torch.manual_seed(1)
-    cfg = make_config("tiny", ["model.classes=Car,Pedestrian,Cyclist", "model.score_threshold=0",
-                               "model.objectness_threshold=0", "model.final_nms_iou=1.0",
-                               "model.final_topk=100000"], mode="stereo").model
-    model = TLNet(cfg).eval()
-    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
-    with torch.no_grad():
-        _, feat, _ = model.features(inp)
-        props = model.predict(inp)["proposals"]
-        boxes, _, labels = refined_boxes(props, *model.run_head(model.refine, model.roi_features(feat, props, inp,
-                                                                                               "refine")), cfg)
-        cls, box, ori = model.run_head(model.refine, model.roi_features(feat, boxes, inp, "refine"))
-        cfg.refine_iterate = "score"
-        scored = model.predict(inp)
-        cfg.refine_iterate = "box"
-        moved = model.predict(inp)
-    assert set(np.unique(labels)) == {0, 1, 2} and len(scored["boxes"]) == len(boxes)  # no NMS: all kept
-    probs = torch.softmax(cls, 1).double().numpy()
-    want_score = probs[np.arange(len(labels)), 1 + labels]
-    want_moved = decode_refine(boxes, torch.cat([class_rows(box, labels, 6), class_rows(ori, labels, 2)], 1)
-                               .double().numpy(), cfg.orientation)
-    for out, want_boxes in ((scored, boxes), (moved, want_moved)):
-        for b, s, lab in zip(out["boxes"], out["scores"], out["labels"]):
-            i = np.flatnonzero((labels == lab) & (np.abs(want_boxes - b).max(axis=1) < 1e-6))
-            assert len(i) >= 1 and want_score[i[0]] == pytest.approx(s, rel=1e-5, abs=1e-7)
-    # another class's probability would not do: the three columns differ
-    assert np.abs(probs[:, 1] - probs[:, 2]).max() > 1e-4
 
 
 def test_training_proposals_run_the_rpn_as_at_inference(scene):

@@ -12,7 +12,7 @@ import torch
 
 from tlnet.cli import main as cli_main
 from tlnet.config import (KITTI_MEAN_SIZES, class_anchor_cap, class_sizes, class_stride, config_from_dict,
-                          make_config, refine_iou_small)
+                          make_config)
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import Objects, read_labels, write_labels
 from tlnet.errors import TLNetError
@@ -20,7 +20,7 @@ from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 from tlnet.inference import predict_frame
 from tlnet.model.detector import TLNet, make_input
 from tlnet.model.anchors import iou_bev_axis_aligned, to_axis_aligned
-from tlnet.model.matching import centre_match, match, sample, sample_per_class
+from tlnet.model.matching import match, refine_targets, sample, sample_per_class, sample_rpn
 from tlnet.model.postprocess import class_rows, detections
 from tlnet.training import train
 
@@ -72,7 +72,7 @@ def test_the_anchor_pool_holds_each_class_at_its_size_and_stride(scene):
     assert 3.0 < (label == 1).sum() / (label == 0).sum() < 5.0
     # every anchor passes a zero threshold; each class is capped on its own, the classes at
     # half the stride at 4 x 50 (the same ground as the car's 50)
-    model.cfg.objectness_threshold = 0.0
+    model.cfg.objectness.threshold = 0.0
     model.cfg.max_anchors = 50
     assert (label == 1).sum() > 200 and (label == 2).sum() > 200  # so that the cap cuts
     anchors, kept = model.select_anchors(np.ones((2, 6)), inp, with_classes=True)
@@ -119,7 +119,7 @@ def test_an_anchor_matches_ground_truth_of_its_own_class_only():
     assert pos.tolist() == [True, True] and best.tolist() == [0, 1]
 
 
-def test_the_small_classes_refinement_thresholds_judge_their_proposals_only():
+def test_the_refinement_judges_every_class_by_the_papers_thresholds():
     # the pedestrian (0.84 m long along x, 0.66 m wide) and a car (3.9 x 1.6) far apart;
     # proposals slid along x. By hand, axis-aligned BEV IoU of a box slid by d along its
     # length l (width w): (l - d) w / (2 l w - (l - d) w):
@@ -133,100 +133,16 @@ def test_the_small_classes_refinement_thresholds_judge_their_proposals_only():
     car = np.array([-10.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0])
     gt, labels = np.stack([car, PED]), np.array([0, 1])
     props = np.stack([PED + [d, 0, 0, 0, 0, 0, 0] for d in (0.3, 0.4, 0.5)] + [car + [1.2, 0, 0, 0, 0, 0, 0]])
-    base = ["model.classes=Car,Pedestrian", "model.add_gt_proposals=false", "model.refine_gt_copies=0"]
-    rng = np.random.default_rng(0)
+    base = ["model.classes=Car,Pedestrian", "model.add_gt_proposals=false"]
     # the paper's 0.6 / 0.5 for every class: the pedestrian's three near misses train as
     # background; the car's 0.53 is neither
-    model = TLNet(make_config("tiny", base).model)
-    _, pos, neg, best = model.match_refine(props, gt, rng, labels)
+    _, pos, neg, best = refine_targets(make_config("tiny", base).model, props, gt)
     assert pos.tolist() == [False] * 4 and neg.tolist() == [True, True, True, False]
     assert best.tolist() == [1, 1, 1, 0]
-    # small classes at 0.45 / 0.3: 0.47 positive, 0.35 neither, 0.25 negative; the car's
-    # thresholds stay (0.53 is still neither, though above 0.45)
-    model = TLNet(make_config("tiny", base + ["model.refine_pos_iou_small=0.45",
-                                              "model.refine_neg_iou_small=0.3"]).model)
-    _, pos, neg, _ = model.match_refine(props, gt, rng, labels)
-    assert pos.tolist() == [True, False, False, False] and neg.tolist() == [False, False, True, False]
-    # a Car-only model's ground truths are all of the first class: the small values never apply
-    car_only = TLNet(make_config("tiny", ["model.add_gt_proposals=false", "model.refine_pos_iou_small=0.45",
-                                          "model.refine_neg_iou_small=0.3"]).model)
-    _, pos, neg, _ = car_only.match_refine(props, gt, rng)
-    assert pos.tolist() == [False] * 4 and neg.tolist() == [True, True, True, False]
-    # 0 means the Car value; one unset falls back on its own, and neg above pos is refused
-    m = make_config("tiny", base + ["model.refine_pos_iou_small=0.55"]).model
-    assert refine_iou_small(m) == (0.55, 0.5) and refine_iou_small(make_config("tiny", base).model) == (0.6, 0.5)
-    with pytest.raises(TLNetError, match=r"refine_neg_iou_small must be <= .*, got 0.5 > 0.45"):
-        make_config("tiny", base + ["model.refine_pos_iou_small=0.45"])
-
-
-def test_match_takes_a_threshold_per_ground_truth():
-    # two ground truths, one box on each at IoU 1 and one at 0.4737 (the pedestrian slid 0.3 m):
-    # thresholds per ground truth judge each box by its best one's
-    gt = np.stack([PED, PED + [5.0, 0, 0, 0, 0, 0, 0]])
-    boxes = np.stack([PED + [0.3, 0, 0, 0, 0, 0, 0], gt[1] + [0.3, 0, 0, 0, 0, 0, 0]])
-    pos, neg, best = match(boxes, gt, np.array([0.6, 0.45]), np.array([0.5, 0.3]))
-    assert best.tolist() == [0, 1] and pos.tolist() == [False, True] and neg.tolist() == [True, False]
-    # numbers and arrays mix; the same numbers for both give the scalar rule's result
-    assert match(boxes, gt, np.array([0.6, 0.6]), 0.5)[1].tolist() == match(boxes, gt, 0.6, 0.5)[1].tolist()
-
-
-def test_centre_match_makes_boxes_centred_on_an_eligible_truth_its_positives():
-    # ground truths: 0 a car at x=0 (not eligible), 1 and 2 small objects at x=5 and x=5.5
-    gt = np.array([[0.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0], [5.0, 1.65, 20.0, 1.7, 0.6, 1.8, 0.0],
-                   [5.5, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0]])
-    eligible = np.array([False, True, True])
-    # boxes' BEV centres: on the car; 0.2 m in z from gt 1; 0.2 m in x from gt 2 (0.3 from gt 1:
-    # the nearest wins); 0.4 m from gt 1 (beyond the radius); already a positive of the car
-    # but 0.1 m from gt 1 (an IoU match is kept)
-    boxes = np.array([[0.0, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0], [5.0, 1.65, 20.2, 1.7, 0.6, 0.8, 1.57],
-                      [5.3, 1.65, 20.0, 1.7, 0.6, 0.8, 0.0], [5.0, 1.65, 19.6, 1.7, 0.6, 0.8, 0.0],
-                      [5.0, 1.65, 20.1, 1.5, 1.6, 3.9, 0.0]])
-    pos = np.array([False, False, False, False, True])
-    neg = np.array([True, True, True, True, False])
-    best = np.array([0, 1, 1, 1, 0])
-    p, n, b = centre_match(boxes, gt, 0.25, eligible, pos, neg, best)
-    assert p.tolist() == [False, True, True, False, True]
-    assert n.tolist() == [True, False, False, True, False]
-    assert b.tolist() == [0, 1, 2, 1, 0]
-    # the inputs are not changed; radius 0 or nothing eligible gives them back
-    assert pos.tolist() == [False, False, False, False, True] and best.tolist() == [0, 1, 1, 1, 0]
-    for radius, elig in ((0.0, eligible), (0.25, np.zeros(3, bool))):
-        p0, n0, b0 = centre_match(boxes, gt, radius, elig, pos, neg, best)
-        assert p0.tolist() == pos.tolist() and n0.tolist() == neg.tolist() and b0.tolist() == best.tolist()
-
-
-def test_refine_centre_radius_turns_wrong_shaped_boxes_on_a_cyclist_into_its_positives():
-    # a cyclist 1.76 m long along x, 0.6 m wide, and a car far away. By hand (axis-aligned BEV IoU):
-    #   the cyclist's box turned 90 degrees in place: 0.6 * 0.6 / (2 * 1.056 - 0.36) = 0.2055
-    #   a pedestrian-sized box (0.84 x 0.66) 0.35 m off in z: x overlap 0.84, z overlap
-    #   0.3 - (0.35 - 0.33) = 0.28; 0.2352 / (1.056 + 0.5544 - 0.2352) = 0.1710
-    #   the car's box turned 90 degrees in place: 1.6 * 1.6 / (2 * 6.24 - 2.56) = 0.2581
-    cyc = np.array([-5.0, 1.65, 12.0, 1.74, 0.6, 1.76, 0.0])
-    car = np.array([6.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0])
-    gt, labels = np.stack([car, cyc]), np.array([0, 2])
-    props = np.stack([cyc + [0, 0, 0, 0, 0, 0, math.pi / 2],
-                      np.array([-5.0, 1.65, 12.35, 1.76, 0.66, 0.84, 0.0]),
-                      car + [0, 0, 0, 0, 0, 0, math.pi / 2]])
-    iou = iou_bev_axis_aligned(to_axis_aligned(props), to_axis_aligned(gt))
-    assert np.round([iou[0, 1], iou[1, 1], iou[2, 0]], 4).tolist() == [0.2055, 0.171, 0.2581]
-    base = [THREE, "model.add_gt_proposals=false", "model.refine_gt_copies=0"]
-    rng = np.random.default_rng(0)
-    _, pos, neg, best = TLNet(make_config("tiny", base).model).match_refine(props, gt, rng, labels)
-    assert pos.tolist() == [False] * 3 and neg.tolist() == [True] * 3 and best.tolist() == [1, 1, 0]
-    # within 0.3 m: the turned box becomes the cyclist's positive; 0.35 m off and the car's stay
-    model = TLNet(make_config("tiny", base + ["model.refine_centre_radius=0.3"]).model)
-    _, pos, neg, best = model.match_refine(props, gt, rng, labels)
-    assert pos.tolist() == [True, False, False] and neg.tolist() == [False, True, True]
-    assert best.tolist() == [1, 1, 0]
-    # 0.4 m reaches the pedestrian-sized box too; a car is never matched by distance
-    model = TLNet(make_config("tiny", base + ["model.refine_centre_radius=0.4"]).model)
-    _, pos, _, _ = model.match_refine(props, gt, rng, labels)
-    assert pos.tolist() == [True, True, False]
-    car_only = TLNet(make_config("tiny", ["model.add_gt_proposals=false", "model.refine_centre_radius=5"]).model)
-    _, pos, neg, _ = car_only.match_refine(props[2:], car[None], rng)
-    assert pos.tolist() == [False] and neg.tolist() == [True]
-    with pytest.raises(TLNetError, match=r"model.refine_centre_radius must be a number >= 0 \(0: off\), got -0.1"):
-        make_config("tiny", ["model.refine_centre_radius=-0.1"])
+    # with add_gt_proposals the ground truths join last, each its own positive
+    boxes, pos, neg, best = refine_targets(make_config("tiny", ["model.classes=Car,Pedestrian"]).model, props, gt)
+    np.testing.assert_array_equal(boxes[-2:], gt)
+    assert pos.tolist()[-2:] == [True, True] and best.tolist()[-2:] == [0, 1]
 
 
 def _pools(counts):
@@ -282,8 +198,8 @@ def test_the_model_draws_its_rpn_batch_by_its_setting():
     pos, neg, labels = _pools([(10, 1000, 5), (1, 4000, 0), (0, 4000, 0)])
 
     def draw(*overrides):
-        model = TLNet(make_config("tiny", list(overrides)).model)
-        return [x.tolist() for x in model.sample_rpn(pos, neg, labels, np.random.default_rng(5))]
+        cfg = make_config("tiny", list(overrides)).model
+        return [x.tolist() for x in sample_rpn(cfg, pos, neg, labels, np.random.default_rng(5))]
 
     b = make_config("tiny").model.rpn_batch
     f = make_config("tiny").model.rpn_pos_fraction
@@ -302,44 +218,6 @@ def test_per_class_rpn_sampling_is_on_and_older_checkpoints_keep_one_draw():
     del d["model"]["rpn_sample_per_class"]
     assert config_from_dict(d).model.rpn_sample_per_class is False
     assert make_config("cpu", [THREE, "model.rpn_sample_per_class=false"]).model.rpn_sample_per_class is False
-
-
-def test_the_rpn_reads_each_anchors_own_class_outputs(scene):
-    """model.rpn_class_outputs: the RPN head gives 2 logits and 6 offsets per class, and each
-    anchor gets its class's block; off (and for one class) the head is the paper's."""
-    torch.manual_seed(0)
-    model = TLNet(make_config("tiny", [THREE, "model.rpn_class_outputs=true"], mode="stereo").model).eval()
-    assert model.rpn.cls[-1].out_features == 6 and model.rpn.reg[-1].out_features == 18
-    x = torch.randn(5, model.rpn.cls[0][0].in_features)
-    labels = np.array([2, 0, 1, 1, 0])
-    logits, deltas = model.run_rpn(x, labels)
-    full_l, full_d = model.rpn(x)
-    for i, k in enumerate(labels):
-        torch.testing.assert_close(logits[i], full_l[i, 2 * k: 2 * k + 2])
-        torch.testing.assert_close(deltas[i], full_d[i, 6 * k: 6 * k + 6])
-    # off, and for a Car-only model whatever the setting: one block, returned as it is
-    for overrides in ([THREE], ["model.rpn_class_outputs=true"]):
-        plain = TLNet(make_config("tiny", overrides, mode="stereo").model).eval()
-        assert plain.rpn.cls[-1].out_features == 2 and plain.rpn.reg[-1].out_features == 6
-        xp = torch.randn(3, plain.rpn.cls[0][0].in_features)
-        torch.testing.assert_close(plain.run_rpn(xp, np.array([0, 0, 0]))[0], plain.rpn(xp)[0])
-    # training: the loss reaches only the blocks of the classes the sampled anchors have
-    cfg = make_config("tiny", [THREE, "model.rpn_class_outputs=true"], mode="stereo").model
-    model = TLNet(cfg)
-    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
-    losses = model.forward_train(inp, stage=3, rng=np.random.default_rng(0))
-    assert all(torch.isfinite(v) for v in losses.values())
-    losses["rpn_cls"].backward()
-    g = model.rpn.cls[-1].weight.grad.abs().sum(1).reshape(3, 2).sum(1)
-    assert (g > 0).all()  # the scene has anchors of all three classes
-    model.zero_grad()
-    model.run_rpn(torch.randn(4, x.shape[1]), np.array([1, 1, 1, 1]))[0].sum().backward()
-    g = model.rpn.cls[-1].weight.grad.abs().sum(1).reshape(3, 2).sum(1)
-    assert g[0] == 0 and g[2] == 0 and g[1] > 0  # pedestrian anchors train the pedestrian block only
-    # an older checkpoint (no such key) has the shared head
-    d = make_config("cpu", [THREE]).to_dict()
-    del d["model"]["rpn_class_outputs"]
-    assert config_from_dict(d).model.rpn_class_outputs is False
 
 
 def test_class_rows_take_each_rows_block():
@@ -399,10 +277,9 @@ def test_best_class_assignment_outputs_each_proposal_once_as_its_most_probable_c
     assert sorted(np.round(kept[1], 2).tolist()) == [0.4, 0.5, 0.6]
 
 
-def test_the_per_class_balanced_loss_weighs_each_class_present_alike():
+def test_the_balanced_loss_averages_positives_and_negatives_apart():
     """Row i's logit is L_i at its own label and 0 at the 3 others, so its cross-entropy is
-    log(e^L_i + 3) - L_i. Negatives (0) are averaged apart in both losses; the positives are
-    averaged over all of them, or per class (1: three rows, 3: one) and then over classes."""
+    log(e^L_i + 3) - L_i. Negatives (0) and positives are averaged apart, then summed."""
     from tlnet.model.losses import balanced_ce
 
     labels = torch.tensor([0, 0, 1, 1, 1, 3])
@@ -410,32 +287,11 @@ def test_the_per_class_balanced_loss_weighs_each_class_present_alike():
     logits = torch.zeros(6, 4)
     logits[torch.arange(6), labels] = L
     ce = [math.log(math.exp(v) + 3) - v for v in L.tolist()]
-    neg, car, cyc = (ce[0] + ce[1]) / 2, sum(ce[2:5]) / 3, ce[5]
-    assert balanced_ce(logits, labels).item() == pytest.approx(neg + sum(ce[2:]) / 4, rel=1e-6)
-    assert balanced_ce(logits, labels, per_class=True).item() == pytest.approx(neg + (car + cyc) / 2, rel=1e-6)
-    one = torch.tensor([0, 0, 1, 1, 1, 1])  # a single class: the two losses are one
-    assert balanced_ce(logits, one, True).item() == pytest.approx(balanced_ce(logits, one).item(), rel=1e-6)
-    assert balanced_ce(logits, torch.zeros(6, dtype=torch.long), True).item() == pytest.approx(
+    assert balanced_ce(logits, labels).item() == pytest.approx((ce[0] + ce[1]) / 2 + sum(ce[2:]) / 4, rel=1e-6)
+    # no positive: the negatives' mean alone
+    assert balanced_ce(logits, torch.zeros(6, dtype=torch.long)).item() == pytest.approx(
         sum(math.log(math.exp(logits[i, 0].item()) + sum(math.exp(x) for x in logits[i, 1:].tolist()))
             - logits[i, 0].item() for i in range(6)) / 6, rel=1e-6)
-
-
-def test_the_refinement_loss_is_balanced_per_class_by_its_setting(scene, monkeypatch):
-    """model.refine_class_balance reaches the refinement's loss (the RPN's stays as it was)."""
-    import tlnet.model.detector as det
-
-    real, seen = det.balanced_ce, []
-    monkeypatch.setattr(det, "balanced_ce", lambda lg, lb, per_class=False: seen.append(per_class) or
-                        real(lg, lb, per_class))
-    calls = {}
-    for flag in ("false", "true"):
-        cfg = make_config("tiny", [THREE, f"model.refine_class_balance={flag}"], mode="stereo").model
-        torch.manual_seed(0)
-        seen.clear()
-        TLNet(cfg).forward_train(make_input(KittiDataset(scene, "train", stereo=True)[0], cfg), stage=3,
-                                 rng=np.random.default_rng(0))
-        calls[flag] = list(seen)
-    assert calls["false"] == [False, False] and calls["true"] == [False, True]  # RPN, then refinement
 
 
 def test_a_three_class_model_trains_and_writes_class_names(scene, tmp_path):
@@ -605,7 +461,7 @@ def test_a_model_with_a_refinement_option_trains_and_detects(scene, tmp_path, op
     assert np.isfinite(list(res["losses"].values())).all() and res["losses"]["refine_cls"] > 0
     from tlnet.inference import load_model
 
-    model, cfg = load_model(out / "final.pt", "cpu", ["model.score_threshold=0.0", "model.refine_iterate=box"])
+    model, cfg = load_model(out / "final.pt", "cpu", ["model.score_threshold=0.0"])
     key = option.split("=")[0].split(".")[1]
     assert getattr(cfg.model, key) == {"refine_geometry": True, "refine_context": 2.0}[key]
     inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg.model)

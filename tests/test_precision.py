@@ -97,19 +97,21 @@ def _trained(scene, mode, iterations=60):  # noqa: F811
     return model.eval(), inp
 
 
-def _stages(model, inp, proposals):
-    """Objectness map, RPN scores of the frame's anchors, and the refined boxes and scores of
-    the given proposals: every stage on fixed inputs, so two precisions can be compared."""
+def _stages(model, inp, proposals, anchors=None):
+    """Objectness map, the anchors it keeps, RPN scores of ``anchors`` (default: those kept),
+    and the refined boxes and scores of the given proposals: every stage on fixed inputs, so
+    two precisions can be compared."""
     from tlnet.model.anchors import decode_refine
 
     with torch.no_grad():
         _, feat, logits = model.features(inp)
         prob = torch.softmax(logits, 1)[0, 1].numpy()
-        anchors = model.select_anchors(prob, inp)
+        kept = model.select_anchors(prob, inp)
+        anchors = kept if anchors is None else anchors
         rpn, _ = model.run_head(model.rpn, model.roi_features(model.rpn_map(feat), anchors, inp, "rpn"))
         cls, box, ori = model.run_head(model.refine, model.roi_features(feat, proposals, inp, "refine"))
     boxes = decode_refine(proposals, torch.cat([box, ori], 1).double().numpy(), model.cfg.orientation)
-    return prob, anchors, torch.softmax(rpn, 1)[:, 1].numpy(), boxes, torch.softmax(cls, 1)[:, 1].numpy()
+    return prob, kept, torch.softmax(rpn, 1)[:, 1].numpy(), boxes, torch.softmax(cls, 1)[:, 1].numpy()
 
 
 @needs_bf16
@@ -127,9 +129,12 @@ def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
     p32, a32, r32, b32, s32 = _stages(model, inp, props)
     model.set_precision("bf16")
     out = model.predict(inp)
-    p16, a16, r16, b16, s16 = _stages(model, inp, props)
+    # the bf16 RPN scores fp32's anchors: the anchor cap takes whole cells by probability, and
+    # where two cells nearly tie, bf16's rounding may swap them (and the kept set with them)
+    p16, _, r16, b16, s16 = _stages(model, inp, props, anchors=a32)
     assert np.abs(p16 - p32).max() < 0.03
-    assert np.array_equal(a16, a32)  # the same anchors pass the filter
+    threshold = model.cfg.objectness.threshold  # no cell near it here: the same cells pass the filter
+    assert np.array_equal(p16 >= threshold, p32 >= threshold)
     # the RPN's scores of 2,000 anchors: a few near 0.5, where a score moves most with its logit
     # (by a quarter of the logit's error), moved by up to 0.034 with one thread's weights
     d = np.abs(r16 - r32)

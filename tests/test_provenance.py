@@ -126,12 +126,12 @@ def test_a_benchmark_line_states_threads_code_and_command(monkeypatch):
     try:
         assert provenance.use_threads(1) == 1 and torch.get_num_threads() == 1
         assert provenance.use_threads(0) == 1  # 0 keeps what is in force
-        monkeypatch.setattr("sys.argv", ["benchmarks/fusion_cost.py", "--threads", "1"])
+        monkeypatch.setattr("sys.argv", ["benchmarks/inference_cost.py", "--fusion-swap", "--threads", "1"])
         line = provenance.describe("fp32")
     finally:
         torch.set_num_threads(threads)
     code = provenance.code_version()
     assert ", 1 torch threads, precision fp32;" in line
-    assert line.endswith("command: benchmarks/fusion_cost.py --threads 1")
+    assert line.endswith("command: benchmarks/inference_cost.py --fusion-swap --threads 1")
     assert (code["commit"][:10] in line) if code["commit"] else "no git checkout" in line
     assert provenance.cpu_name() in line and provenance.cpu_name() not in ("", None)

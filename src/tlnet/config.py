@@ -1,7 +1,8 @@
 """Typed configuration with named presets, command-line overrides and strict keys.
 
-A configuration is a :class:`Config` of nested frozen-free dataclasses
-(``model``, ``train``). Presets are functions returning a full Config:
+A configuration is a :class:`Config` of nested dataclasses: ``model`` (with the components
+that have settings of their own, ``model.objectness`` and ``model.align``) and ``train``.
+Presets are functions returning a full Config:
 
 * ``paper``: the paper's setup (VGG-16 widths, 384x1248 input, K = 1024,
   20k/40k/60k/20k iterations, Adam 1e-4 then SGD, L2 5e-3) — a GPU job;
@@ -12,8 +13,11 @@ A configuration is a :class:`Config` of nested frozen-free dataclasses
 * ``demo``: the ``cpu`` model with a short schedule, for ``tlnet demo``;
 * ``tiny``: a few-second configuration for tests.
 
-Overrides are ``section.key=value`` strings (``--set train.lr=3e-4``); unknown keys raise
-:class:`TLNetError` listing the valid ones, and values are parsed to the field's type.
+Overrides are ``section.key=value`` strings (``--set train.lr=3e-4``,
+``--set model.align.range=3``); unknown keys raise :class:`TLNetError` listing the valid
+ones, and values are parsed to the field's type. Keys that moved into a component
+(:data:`MOVED_KEYS`) are still read at their old names; options that were removed
+(:data:`REMOVED_KEYS`) are refused with the last commit that has them.
 Every value is then checked by :func:`validate` (type, range or choices: :data:`RULES`), as
 is a checkpoint's config when :func:`config_from_dict` rebuilds it (which also refuses keys
 this version does not know).
@@ -32,7 +36,51 @@ from .errors import TLNetError
 PRECISIONS = ("fp32", "bf16", "fp16")  # train.precision (tlnet.model.precision)
 
 
-@dataclass
+@dataclass(slots=True)
+class ObjectnessConfig:
+    """The front-view objectness on the pool5 grid: its training target, and which anchors
+    it lets through to the RPN (``model.objectness.*``)."""
+    # "paper": a cell is an object's when it lies within radius cells of the projected 3D
+    # centre; "official": the central region of the object's 2D box
+    rule: str = "paper"
+    radius: float = 1.8  # in cell widths (paper rule)
+    box_fraction: float = 0.25  # half-extent of the central region (official rule)
+    threshold: float = 0.3  # keep anchors whose cell probability passes it
+    fallback: float = 0.01  # threshold used when no anchor passes
+
+
+@dataclass(slots=True)
+class AlignConfig:
+    """Beyond the paper: the stereo depth alignment (:mod:`tlnet.model.alignment`,
+    ``model.align.*``; switched on by ``model.stereo_align``). Each final box is slid along its
+    left ray to the depth at which the right image matches the left one over the box;
+    inference only (no parameter depends on it), stereo only."""
+    range: float = 2.0  # the depth search spans +-max(range m, range_frac * depth)
+    range_frac: float = 0.1
+    steps: int = 41  # candidate depths in that span
+    # then this many headings over 180 degrees are tried at the depth found (0: none); a box
+    # turns only where that lowers the photometric cost by yaw_gain (a fraction)
+    yaws: int = 8
+    yaw_gain: float = 0.1
+    # each aligned box's score becomes sqrt(score * contrast), its alignment contrast being
+    # how clearly the right image confirms the box at some depth (0 where it cannot), so that
+    # boxes stereo cannot confirm rank lower
+    rescore: bool = True
+    # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
+    # one car found at different depths can meet where the car is
+    nms_iou: float = 0.5
+    # then box voting among the aligned boxes (per class, at this BEV IoU; 0: none): each box
+    # the NMS keeps becomes the score-weighted mean of the aligned boxes of its class that
+    # overlap it. The NMS keeps the better-scored box of two that met, which is often the worse
+    # placed: +0.2 to +3.0 AP_3D@0.5 (R40) on five models (docs/results.md, "Box voting after the stereo alignment")
+    vote_iou: float = 0.5
+    # the rays meet a pedestrian's box shrunk to 0.3 of its width and length and a cyclist's to
+    # 0.2 of its width, where the body and bicycle are (tlnet.model.alignment.SURFACE); off: the
+    # whole box, as for a car (which, with it, found those classes 0.35 m too far)
+    surface: bool = True
+
+
+@dataclass(slots=True)
 class ModelConfig:
     mode: str = "stereo"  # "mono" (left image only) or "stereo" (TLNet)
     # -- backbone: VGG-16 without FC; widths of conv1..conv5, convs per block
@@ -45,17 +93,13 @@ class ModelConfig:
     image_width: int = 1248
     pixel_mean: tuple = (92.8403, 97.7996, 93.5843)  # RGB, subtracted from 0..255 pixels
     # -- front-view objectness (pool5 grid)
-    objectness_rule: str = "paper"  # "paper": dist to projected 3D centre < radius*cell; "official": central 2D-box region
-    objectness_radius: float = 1.8  # in cell widths (paper rule)
-    objectness_box_fraction: float = 0.25  # half-extent of the central region (official rule)
-    objectness_threshold: float = 0.3  # keep anchors whose cell probability passes it
-    objectness_fallback: float = 0.01  # threshold used when no anchor passes
+    objectness: ObjectnessConfig = field(default_factory=ObjectnessConfig)
     # -- 3D anchors on the ground plane
     # one model detects 1-3 of Car, Pedestrian, Cyclist (the paper: Car only)
     classes: tuple = ("Car",)
     anchor_stride: float = 0.25
     # anchor stride of Pedestrian and Cyclist; 0: anchor_stride. A footprint of 0.66 x 0.84 m
-    # needs a finer grid than a car's: half a metre off is a BEV IoU near 0.2 (README)
+    # needs a finer grid than a car's: half a metre off is a BEV IoU near 0.2
     anchor_stride_small: float = 0.0
     anchor_depth: tuple = (0.0, 70.0)
     anchor_lateral: tuple = (-40.0, 40.0)  # x range before the frustum test
@@ -67,7 +111,8 @@ class ModelConfig:
     # beyond the paper: a class on a finer grid (anchor_stride_small) gets the cap times
     # (anchor_stride / its stride)^2, so every class's cap covers the same ground. With one
     # cap for all, the 0.25 m pedestrian and cyclist pools of the cpu preset were cut to a tenth
-    # and lost the anchors of two thirds of those objects (docs/results.md, stage recall).
+    # and lost the anchors of two thirds of those objects (docs/results.md, "The anchor caps and
+    # the RPN's sample per class").
     # False: every class capped at max_anchors (checkpoints written before this setting)
     anchor_cap_by_area: bool = True
     # -- RPN
@@ -82,16 +127,9 @@ class ModelConfig:
     # by the classes that have anchors in the frame, each balanced on its own. Drawn from
     # all anchors at once, the negatives follow the anchor counts: with the caps by area the
     # pedestrian and cyclist pools are four times the car pool and left cars a tenth of the
-    # negatives (docs/results.md). False: one draw over all anchors (checkpoints written
-    # before this setting)
+    # negatives (docs/results.md, "The anchor caps and the RPN's sample per class"). False: one
+    # draw over all anchors (checkpoints written before this setting)
     rpn_sample_per_class: bool = True
-    # beyond the paper (models of several classes): the RPN head gives each class its own
-    # objectness and box offsets, and an anchor reads those of its class (as Faster R-CNN's
-    # RPN has outputs per anchor shape). One shared objectness must tell from a 5x5 crop
-    # alone whether a cyclist-sized box on a pedestrian is "its" object. Off by default: it
-    # raised the small classes' proposal recall but no AP (one seed, docs/results.md). One
-    # class: no change
-    rpn_class_outputs: bool = False
     rpn_nms_iou: float = 0.8
     rpn_pre_nms: int = 6000  # best-scoring boxes entering the RPN NMS
     rpn_topk: int = 1024  # K proposals, training and inference (paper)
@@ -101,46 +139,16 @@ class ModelConfig:
     refine_fc_layers: int = 3
     refine_pos_iou: float = 0.6
     refine_neg_iou: float = 0.5
-    # beyond the paper (training): the thresholds for proposals whose best ground truth is a
-    # Pedestrian or Cyclist; 0: refine_pos_iou / refine_neg_iou. A 0.6 m wide box 0.15 m
-    # off across is already below IoU 0.6, so the RPN leaves such an object few positives,
-    # and its near misses (IoU 0.3-0.5), crops that show the whole object, train as
-    # background. Off by default: at 0.45 / 0.3 a pedestrian got twice the positives, but
-    # no class's AP moved (one seed, docs/results.md)
-    refine_pos_iou_small: float = 0.0
-    refine_neg_iou_small: float = 0.0
-    # beyond the paper (training): a refinement training box whose BEV centre lies within this
-    # many metres of a Pedestrian or Cyclist ground truth is a positive of that object, whatever
-    # its IoU (then the nearest such object's). The RPN's pedestrian-sized and cyclist-sized
-    # proposals sit on both kinds of person, and at an IoU threshold the wrong-sized or
-    # wrong-turned box centred on a cyclist (IoU 0.2-0.4) trains as background: more such boxes
-    # than the cyclist has positives, crops that show the same rider (docs/results.md, issue 18).
-    # The per-class box deltas then learn to bring the box to the object's size. Off by default:
-    # at 0.3, one seed, no cyclist AP moved (docs/results.md). 0: off (IoU only)
-    refine_centre_radius: float = 0.0
     refine_batch: int = 1024
     refine_pos_fraction: float = 0.5
     add_gt_proposals: bool = True  # training: ground truths join the proposals
-    # beyond the paper (several classes, training only): the refinement's classification loss
-    # averages its positives per class, then over the classes in the batch, instead of over all
-    # positives, where cars outnumber cyclists 25 to 1 (docs/results.md, issue 18). Off: the
-    # official code's loss
-    refine_class_balance: bool = False
     # training: each ground truth also joins the proposals this many times slid along the
     # left camera's ray by a depth drawn uniformly from +-refine_depth_jitter metres, and the
     # box regression always learns to bring these back (whatever their IoU). Without them the
     # regression sees only proposals of IoU >= refine_pos_iou, whose depth is at most a few
-    # tenths of a metre off, and learns no depth correction (docs/results.md, depth probe).
+    # tenths of a metre off, and learns no depth correction (docs/results.md, "Depth probe").
     refine_jitter_copies: int = 4
     refine_depth_jitter: float = 2.0
-    # beyond the paper, training: each ground truth also joins the proposals this many times
-    # moved a little (centre by up to refine_gt_shift of its length and width, size by up to
-    # 10 %, heading by up to 15 degrees) and is then matched like any proposal. The RPN leaves
-    # a small object few proposals of IoU >= refine_pos_iou, so its class's positives are
-    # almost only its exact box, unlike the offset boxes the head scores at inference
-    # (docs/results.md, issue 18). 0: none (the paper)
-    refine_gt_copies: int = 0
-    refine_gt_shift: float = 0.15
     # beyond the paper: the refinement's FC layers also read each box's geometry (log of its
     # h, w, l and depth, and of its left RoI's width and height in input pixels;
     # tlnet.model.heads.box_geometry). RoIAlign resamples every RoI to the same square, so
@@ -151,26 +159,18 @@ class ModelConfig:
     # this factor about its centre (in each view; fused like the tight crop, its channels
     # joined to the tight crop's). A 7 x 7 crop of a small box shows only the box: a cyclist's
     # wheels look like a car's, and what tells them apart (a rider above, a car's body
-    # around) lies outside it (docs/results.md, issue 18). 0: off (the paper); else >= 1
+    # around) lies outside it (docs/results.md, "Pedestrians and cyclists"). 0: off (the paper);
+    # else >= 1
     refine_context: float = 0.0
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
-    # beyond the paper: box voting. Each box the final NMS keeps becomes the score-weighted
-    # mean (x, y, z, h, w, l; its own heading) of the class's refined boxes that overlap it by
-    # at least this axis-aligned BEV IoU and pass score_threshold. 0: off (the paper). The
-    # best-scoring box of a cluster is often not its best-placed one (benchmarks/stage_recall.py)
-    final_vote_iou: float = 0.0
-    # beyond the paper, inference only: the refinement head run a second time on its own
-    # boxes. "score": the first pass's boxes ranked by the second pass's score, which judges the
-    # box that is output rather than the proposal it came from; "box": boxes and scores of the
-    # second pass; "off": one pass (the paper)
-    refine_iterate: str = "off"
     final_topk: int = 100
     score_threshold: float = 0.05
     # beyond the paper (several classes only): which classes a refined proposal is output as.
     # "every": one box per class, scored by that class's probability (Faster R-CNN); "best":
     # one box, of its most probable non-background class (the official AVOD-based code). On
-    # held-out scenes the two differed by at most 0.25 AP in any class (docs/results.md, issue 18)
+    # held-out scenes the two differed by at most 0.25 AP in any class (docs/experiments.md, "Each
+    # proposal once, as its most probable class (`model.class_assign=best`)")
     class_assign: str = "every"
     dropout: float = 0.5
     # -- TLNet stereo fusion
@@ -184,42 +184,11 @@ class ModelConfig:
     # 5x5 / 7x7 input, which are then average-pooled (the paper does not say; the official
     # code measures on 16x16 and 32x32 crops). 1: on the head's input itself.
     coherence_pool: tuple = (3, 4)
-    # -- beyond the paper: stereo depth alignment (tlnet.model.alignment). Each final box is
-    # slid along its left ray to the depth at which the right image matches the left one over
-    # the box; inference only (no parameter depends on it), stereo only
+    # -- beyond the paper: the stereo depth alignment of the final boxes (inference only)
     stereo_align: bool = False
-    align_range: float = 2.0  # the depth search spans +-max(align_range m, align_range_frac * depth)
-    align_range_frac: float = 0.1
-    align_steps: int = 41  # candidate depths in that span
-    # then this many headings over 180 degrees are tried at the depth found (0: none); a box
-    # turns only where that lowers the photometric cost by align_yaw_gain (a fraction)
-    align_yaws: int = 8
-    align_yaw_gain: float = 0.1
-    # each aligned box's score becomes sqrt(score * contrast), its alignment contrast being
-    # how clearly the right image confirms the box at some depth (0 where it cannot), so that
-    # boxes stereo cannot confirm rank lower
-    align_rescore: bool = True
-    # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
-    # one car found at different depths can meet where the car is
-    align_nms_iou: float = 0.5
-    # then box voting among the aligned boxes (per class, at this BEV IoU; 0: none): each box
-    # the NMS keeps becomes the score-weighted mean of the aligned boxes of its class that
-    # overlap it, as final_vote_iou does before the alignment. The NMS keeps the better-scored
-    # box of two that met, which is often the worse placed: +0.2 to +3.0 AP_3D@0.5 (R40) on
-    # five models (docs/results.md, "Box voting after the stereo alignment")
-    align_vote_iou: float = 0.5
-    # a box whose points see another detection more than a metre nearer first is searched again
-    # without those points (a car behind another is otherwise pulled onto it). Off: with the
-    # many false detections of the models trained here it cost 4 AP_3D@0.5 on the demo
-    # (docs/results.md); for a detector whose detections are mostly real
-    align_occlusion: bool = False
-    # the rays meet a pedestrian's box shrunk to 0.3 of its width and length and a cyclist's to
-    # 0.2 of its width, where the body and bicycle are (tlnet.model.alignment.SURFACE); off: the
-    # whole box, as for a car (which, with it, found those classes 0.35 m too far)
-    align_surface: bool = True
+    align: AlignConfig = field(default_factory=AlignConfig)
 
-
-@dataclass
+@dataclass(slots=True)
 class TrainConfig:
     stage_iters: tuple = (20000, 40000, 60000, 20000)  # objectness, +RPN, +refinement, SGD
     lr: float = 1e-4
@@ -248,7 +217,7 @@ class TrainConfig:
     batch_size: int = 1
 
 
-@dataclass
+@dataclass(slots=True)
 class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -284,29 +253,30 @@ def _cpu() -> Config:
     # the paper's 1.8-cell radius is 57.6 px at 384x1248, i.e. 1.2 cells of the 8x26 grid at
     # 832x256 (the same radius in original-image pixels). A 0.5 m anchor stride keeps the
     # anchors that pass the filter under the cap.
-    m.objectness_radius = 1.2
+    m.objectness.radius = 1.2
     m.anchor_stride = 0.5
     m.anchor_stride_small = 0.25
     m.dropout = 0.2  # short schedules learn faster with less dropout
     # s_i on the heads' own crops: finer crops (e.g. 1,4 = 28x28 for refinement) scored higher
     # on synthetic data but more than double a training step on this CPU (RoIAlign backward),
-    # which breaks the 30-minute budget (docs/results.md)
+    # which breaks the 30-minute budget (docs/experiments.md, "Coherence on finer crops for the
+    # `cpu` preset (`model.coherence_pool=1,4`)")
     m.coherence_pool = (1, 1)
     t = c.train
-    t.stage_iters = CPU_STEREO_ITERS  # stereo alone on 2 cores: 30 min (docs/results.md)
+    t.stage_iters = CPU_STEREO_ITERS  # stereo alone on 2 cores: 30 min (see below)
     t.lr = 1e-3
     t.sgd_lr = 1e-3
     t.weight_decay = 1e-5
     t.checkpoint_every = 500
     t.val_frames = 100
     # 1,000 synthetic frames seen a few times each: mirrored frames halve the overfitting
-    # (the official code meant to flip too; docs/results.md)
+    # (the official code meant to flip too; docs/results.md, "Flat roads (`synth2k`)")
     t.flip = 0.5
     return c
 
 
 # The cpu schedules, from benchmarks/train_speed.py at 832x256 bf16 on the 2-core machine
-# (docs/results.md, "The cpu preset"): stereo projects to 26 min of steps, mono's own one
+# (docs/results.md, "The `cpu` preset's schedules"): stereo projects to 26 min of steps, mono's own one
 # to 27 (the rest of the 30 minutes goes to loading, checkpoints and validation).
 CPU_STEREO_ITERS = (400, 800, 3000, 400)
 CPU_MONO_ITERS = (800, 1600, 5600, 800)
@@ -318,7 +288,7 @@ def _tiny() -> Config:
     c = _cpu()
     c.preset = "tiny"
     m = c.model
-    m.objectness_radius = 0.8
+    m.objectness.radius = 0.8
     m.widths = (8, 8, 16, 16, 16)
     m.convs_per_block = (1, 1, 1, 1, 1)
     m.pyramid_channels = 8
@@ -345,11 +315,11 @@ def _demo() -> Config:
     c.model.image_height, c.model.image_width = 128, 416
     # at 416x128 the paper's radius would be 0.6 cells of the 4x13 grid; 0.8 is the smallest
     # that always reaches the cell holding the centre (0.71 cells away at most)
-    c.model.objectness_radius = 0.8
+    c.model.objectness.radius = 0.8
     # the stereo depth alignment searches +-3 m rather than 2: at 416 px a box's depth error
-    # is larger (measured on 4 demo models and held-out scenes, docs/results.md, "The
-    # alignment's span"); inference only
-    c.model.align_range = 3.0
+    # is larger (measured on 4 demo models and held-out scenes; docs/results.md, "The alignment's span");
+    # inference only
+    c.model.align.range = 3.0
     c.train.stage_iters = (100, 200, 500, 100)
     c.train.checkpoint_every = 200
     return c
@@ -394,11 +364,6 @@ def class_stride(m, cls: str) -> float:
     return m.anchor_stride_small if cls in SMALL_CLASSES and m.anchor_stride_small > 0 else m.anchor_stride
 
 
-def refine_iou_small(m) -> tuple:
-    """(pos, neg): the refinement's IoU thresholds for Pedestrian and Cyclist ground truths."""
-    return (m.refine_pos_iou_small or m.refine_pos_iou, m.refine_neg_iou_small or m.refine_neg_iou)
-
-
 def class_anchor_cap(m, cls: str) -> int:
     """How many anchors of one class the objectness filter may keep in a frame."""
     if not m.anchor_cap_by_area:
@@ -426,20 +391,72 @@ def _parse(text: str, current, name: str):
         raise TLNetError(f"bad value {text!r} for {name} (expected {type(current).__name__})") from None
 
 
+# Settings that moved into a component's own dataclass: old checkpoints and ``--set`` lines
+# still say the old key.
+MOVED_KEYS = {**{f"model.objectness_{k}": f"model.objectness.{k}"
+                 for k in ("rule", "radius", "box_fraction", "threshold", "fallback")},
+              **{f"model.align_{k}": f"model.align.{k}"
+                 for k in ("range", "range_frac", "steps", "yaws", "yaw_gain", "rescore", "nms_iou", "vote_iou",
+                           "surface")}}
+
+# Options that were measured, not adopted, and removed with their code paths
+# (docs/experiments.md): key -> the value that meant "off". A checkpoint holding that value
+# loads (the key is dropped); any other value is refused, naming REMOVED_IN.
+REMOVED_KEYS = {"model.rpn_class_outputs": False, "model.refine_centre_radius": 0.0, "model.refine_gt_copies": 0,
+                "model.refine_gt_shift": 0.15, "model.refine_class_balance": False,
+                "model.refine_pos_iou_small": 0.0, "model.refine_neg_iou_small": 0.0,
+                "model.refine_iterate": "off", "model.final_vote_iou": 0.0, "model.align_occlusion": False}
+REMOVED_IN = "55461c6"  # the last commit that has the options of REMOVED_KEYS
+
+
+def _removed(key: str) -> TLNetError:
+    return TLNetError(f"'{key}' was removed (tried, not adopted: docs/experiments.md); the last commit that has "
+                      f"it is {REMOVED_IN}")
+
+
+def canonical_key(key: str) -> str:
+    """Today's name of a ``section.key`` (a moved key's new place); a removed option raises
+    :class:`TLNetError` naming the last commit that has it."""
+    key = key.strip()
+    if key in REMOVED_KEYS:
+        raise _removed(key)
+    return MOVED_KEYS.get(key, key)
+
+
+def _sections(cfg: Config) -> dict:
+    """Dotted prefix -> the dataclass holding that prefix's settings: model, its components
+    (model.objectness, model.align), train."""
+    out = {}
+
+    def walk(prefix, obj):
+        out[prefix] = obj
+        for f in dataclasses.fields(obj):
+            if dataclasses.is_dataclass(getattr(obj, f.name)):
+                walk(f"{prefix}.{f.name}", getattr(obj, f.name))
+    walk("model", cfg.model)
+    walk("train", cfg.train)
+    return out
+
+
+def config_items(cfg: Config) -> list:
+    """[(dotted key, value)] of every setting of a Config (its components' fields included)."""
+    return [(f"{prefix}.{f.name}", getattr(obj, f.name)) for prefix, obj in _sections(cfg).items()
+            for f in dataclasses.fields(obj) if not dataclasses.is_dataclass(getattr(obj, f.name))]
+
+
 def apply_override(cfg: Config, item: str) -> None:
-    """Apply one ``section.key=value`` override in place; unknown keys are rejected."""
+    """Apply one ``section.key=value`` override in place (``model.align.range=3``); unknown
+    keys are rejected, moved ones (:data:`MOVED_KEYS`) are taken at their new place."""
     if "=" not in item:
         raise TLNetError(f"override {item!r} is not of the form section.key=value")
     key, value = item.split("=", 1)
-    key = key.strip()
-    sections = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if dataclasses.is_dataclass(getattr(cfg, f.name))}
-    valid = [f"{s}.{f.name}" for s, obj in sections.items() for f in dataclasses.fields(obj)]
-    if "." not in key or key.split(".", 1)[0] not in sections:
-        raise TLNetError(f"unknown config key '{key}' (valid: {', '.join(valid)})")
-    sec, name = key.split(".", 1)
-    obj = sections[sec]
-    if name not in {f.name for f in dataclasses.fields(obj)}:
-        raise TLNetError(f"unknown config key '{key}' (valid: {', '.join(valid)})")
+    key = canonical_key(key)
+    sections = _sections(cfg)
+    prefix, _, name = key.rpartition(".")
+    obj = sections.get(prefix)
+    if obj is None or name not in {f.name for f in dataclasses.fields(obj)} or dataclasses.is_dataclass(
+            getattr(obj, name)):
+        raise TLNetError(f"unknown config key '{key}' (valid: {', '.join(k for k, _ in config_items(cfg))})")
     setattr(obj, name, _parse(value.strip(), getattr(obj, name), key))
 
 
@@ -510,12 +527,12 @@ MODEL_RULES = {
     "image_height": ((lambda v: _is_int(v) and v >= 32 and v % 32 == 0), "a multiple of 32 (>= 32)"),
     "image_width": ((lambda v: _is_int(v) and v >= 32 and v % 32 == 0), "a multiple of 32 (>= 32)"),
     "pixel_mean": _entries(3, lambda x: _is_number(x) and 0 <= x <= 255, "3 numbers in [0, 255] (RGB)"),
-    "objectness_rule": _one_of("paper", "official"),
-    "objectness_radius": _positive(),
+    "objectness.rule": _one_of("paper", "official"),
+    "objectness.radius": _positive(),
     # a half-extent as a fraction of the 2D box: 0.5 is the whole box, 0 the centre cell only
-    "objectness_box_fraction": _between(0, 0.5),
-    "objectness_threshold": _FRACTION,
-    "objectness_fallback": _FRACTION,
+    "objectness.box_fraction": _between(0, 0.5),
+    "objectness.threshold": _FRACTION,
+    "objectness.fallback": _FRACTION,
     "classes": ((lambda v: isinstance(v, (tuple, list)) and 1 <= len(v) <= len(EVALUATED_CLASSES)
                  and len(set(v)) == len(v) and all(x in EVALUATED_CLASSES for x in v)),
                 f"1 to 3 different classes of {', '.join(EVALUATED_CLASSES)} (the classes the KITTI evaluation "
@@ -536,7 +553,6 @@ MODEL_RULES = {
     "max_anchors": _integer(1),
     "anchor_cap_by_area": _FLAG,
     "rpn_sample_per_class": _FLAG,
-    "rpn_class_outputs": _FLAG,
     "rpn_roi_size": _integer(1),
     "roi_sampling": _integer(1),
     "rpn_fc": _integer(1),
@@ -552,24 +568,16 @@ MODEL_RULES = {
     "refine_fc_layers": _integer(1),  # the heads sit on the trunk's last layer
     "refine_pos_iou": _IOU,
     "refine_neg_iou": _IOU,
-    "refine_pos_iou_small": _between(0, 1, note=" (0: model.refine_pos_iou)"),
-    "refine_neg_iou_small": _between(0, 1, note=" (0: model.refine_neg_iou)"),
-    "refine_centre_radius": _non_negative(" (0: off)"),
     "refine_batch": _integer(1),
     "refine_pos_fraction": _FRACTION,
     "add_gt_proposals": _FLAG,
-    "refine_class_balance": _FLAG,
     "refine_jitter_copies": _integer(0, " (0: none)"),
     "refine_depth_jitter": _non_negative(),
-    "refine_gt_copies": _integer(0, " (0: none)"),
-    "refine_gt_shift": _between(0, 1),
     "refine_geometry": _FLAG,
     "refine_context": ((lambda v: _is_number(v) and (v == 0 or v >= 1)), "0 (off) or a number >= 1"),
     "orientation": _one_of("local", "global"),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),
-    "final_vote_iou": _IOU,
-    "refine_iterate": _one_of("off", "score", "box"),
     "score_threshold": _between(0, 1),
     "class_assign": _one_of("every", "best"),
     "dropout": _between(0, 1, below_hi=True),  # 1 would zero every activation
@@ -579,16 +587,15 @@ MODEL_RULES = {
     "fused_maps": _one_of("raw", "official"),
     "coherence_pool": _entries(2, lambda x: _is_int(x) and x >= 1, "2 integers >= 1 (RPN, refinement)"),
     "stereo_align": _FLAG,
-    "align_range": _positive(),
-    "align_range_frac": _between(0, 1),
-    "align_steps": _integer(3),
-    "align_yaws": _integer(0, " (0: the heading is kept)"),
-    "align_yaw_gain": _between(0, 1),
-    "align_rescore": _FLAG,
-    "align_nms_iou": _IOU,
-    "align_vote_iou": _IOU,
-    "align_occlusion": _FLAG,
-    "align_surface": _FLAG,
+    "align.range": _positive(),
+    "align.range_frac": _between(0, 1),
+    "align.steps": _integer(3),
+    "align.yaws": _integer(0, " (0: the heading is kept)"),
+    "align.yaw_gain": _between(0, 1),
+    "align.rescore": _FLAG,
+    "align.nms_iou": _IOU,
+    "align.vote_iou": _IOU,
+    "align.surface": _FLAG,
 }
 
 TRAIN_RULES = {
@@ -625,24 +632,16 @@ def validate(cfg: Config) -> None:
     """Raise :class:`TLNetError` naming the first invalid setting and its valid range."""
     if not isinstance(cfg.preset, str):
         raise TLNetError(f"preset must be a name, got {cfg.preset!r}")
-    for section in ("model", "train"):
-        obj = getattr(cfg, section)
-        for f in dataclasses.fields(obj):
-            key = f"{section}.{f.name}"
-            ok, description = RULES[key]  # a KeyError here: a new field without a rule
-            value = getattr(obj, f.name)
-            if not ok(value):
-                raise TLNetError(f"{key} must be {description}, got {value!r}")
+    for key, value in config_items(cfg):
+        ok, description = RULES[key]  # a KeyError here: a new field without a rule
+        if not ok(value):
+            raise TLNetError(f"{key} must be {description}, got {value!r}")
     # rules between fields (each is valid on its own by now)
     m, t = cfg.model, cfg.train
     for stage in ("rpn", "refine"):
         pos, neg = getattr(m, f"{stage}_pos_iou"), getattr(m, f"{stage}_neg_iou")
         if neg > pos:  # a box between the two would be a positive and a negative at once
             raise TLNetError(f"model.{stage}_neg_iou must be <= model.{stage}_pos_iou, got {neg} > {pos}")
-    pos, neg = refine_iou_small(m)
-    if neg > pos:
-        raise TLNetError(f"model.refine_neg_iou_small must be <= model.refine_pos_iou_small (0: the value of "
-                         f"refine_neg_iou / refine_pos_iou), got {neg} > {pos}")
     if len(m.anchor_size) != 3 * len(m.classes):
         raise TLNetError(f"model.anchor_size must hold 3 numbers (h, w, l) for each of the {len(m.classes)} "
                          f"classes {','.join(m.classes)}, got {len(m.anchor_size)}")
@@ -658,19 +657,16 @@ def validate(cfg: Config) -> None:
 LEGACY_VALUES = {"model": {"coherence_pool": (1, 1), "roi_sampling": 2, "fused_maps": "raw",
                            "refine_jitter_copies": 0, "refine_depth_jitter": 0.0, "anchor_stride_small": 0.0,
                            "anchor_cap_by_area": False, "rpn_sample_per_class": False,
-                           "rpn_class_outputs": False, "refine_geometry": False,
+                           "refine_geometry": False,
                            "refine_context": 0.0},
                  "train": {"flip": 0.0, "precision": "fp32", "channels_last": False}}
 
 # Model settings that only steer inference (no parameter depends on them): the ones
 # ``tlnet infer --set`` may change on a trained checkpoint.
-INFERENCE_KEYS = ("objectness_threshold", "objectness_fallback", "max_anchors", "anchor_cap_by_area",
+INFERENCE_KEYS = ("objectness.threshold", "objectness.fallback", "max_anchors", "anchor_cap_by_area",
                   "roi_sampling", "rpn_nms_iou", "rpn_pre_nms", "rpn_topk",
-                  "final_nms_iou", "final_topk", "final_vote_iou", "refine_iterate", "score_threshold",
-                  "class_assign", "stereo_align",
-                  "align_range", "align_range_frac", "align_steps", "align_yaws", "align_yaw_gain",
-                  "align_rescore", "align_nms_iou", "align_vote_iou", "align_occlusion",
-                  "align_surface")
+                  "final_nms_iou", "final_topk", "score_threshold", "class_assign", "stereo_align",
+                  *(f"align.{f.name}" for f in dataclasses.fields(AlignConfig)))
 # Run settings that inference honours too: the numeric precision and the memory layout.
 INFERENCE_TRAIN_KEYS = ("precision", "channels_last")
 
@@ -680,7 +676,7 @@ def check_inference_overrides(overrides) -> None:
     ``train.KEY=value`` of :data:`INFERENCE_TRAIN_KEYS`."""
     allowed = [f"model.{k}" for k in INFERENCE_KEYS] + [f"train.{k}" for k in INFERENCE_TRAIN_KEYS]
     for item in overrides:
-        key = item.split("=", 1)[0].strip()
+        key = canonical_key(item.split("=", 1)[0])
         if key not in allowed:
             raise TLNetError(f"'{key}' cannot change at inference; only these settings can: {', '.join(allowed)}")
 
@@ -693,32 +689,56 @@ def apply_inference_overrides(cfg: Config, overrides) -> None:
     validate(cfg)
 
 
+def _saved_items(d: dict):
+    """(dotted key, value) of a saved config's model and train sections, nested mappings
+    (the components' sections) walked into."""
+    def walk(prefix, values):
+        for k, v in values.items():
+            if isinstance(v, dict):
+                yield from walk(f"{prefix}.{k}", v)
+            else:
+                yield f"{prefix}.{k}", v
+    for section in ("model", "train"):
+        yield from walk(section, d.get(section, {}))
+
+
 def config_from_dict(d: dict) -> Config:
     """Rebuild a Config saved with :meth:`Config.to_dict` (e.g. from a checkpoint).
 
     A key an old checkpoint lacks gets its :data:`LEGACY_VALUES` entry (else today's
-    default); a key this version does not know, or a value :func:`validate` refuses, raises
+    default); a moved key (:data:`MOVED_KEYS`) is read at its new place; a removed option
+    (:data:`REMOVED_KEYS`) is dropped where it holds its "off" value. A key this version does
+    not know, a removed option switched on, or a value :func:`validate` refuses, raises
     :class:`TLNetError` (the caller adds the file)."""
-    sections = {"model": ModelConfig, "train": TrainConfig}
     if not isinstance(d, dict):
         raise TLNetError(f"checkpoint config must be a mapping, got {type(d).__name__}")
-    unknown = [str(k) for k in d if k not in (*sections, "preset")]
-    for section, cls in sections.items():
-        values = d.get(section, {})
-        if not isinstance(values, dict):
-            raise TLNetError(f"checkpoint config section '{section}' must be a mapping, got {type(values).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown += [f"{section}.{k}" for k in values if k not in names]
+    for section in ("model", "train"):
+        if not isinstance(d.get(section, {}), dict):
+            raise TLNetError(f"checkpoint config section '{section}' must be a mapping, "
+                             f"got {type(d[section]).__name__}")
+    cfg = Config(preset=d.get("preset", "custom"))
+    for section, values in LEGACY_VALUES.items():
+        for k, v in values.items():
+            setattr(getattr(cfg, section), k, v)
+    sections = _sections(cfg)
+    unknown = [str(k) for k in d if k not in ("model", "train", "preset")]
+    for key, value in _saved_items(d):
+        value = tuple(value) if isinstance(value, list) else value  # JSON and old pickles hold lists
+        if key in REMOVED_KEYS:
+            if value == REMOVED_KEYS[key]:
+                continue
+            raise TLNetError(f"checkpoint config sets {key}={value!r}: {_removed(key).problem}")
+        key = MOVED_KEYS.get(key, key)
+        prefix, _, name = key.rpartition(".")
+        obj = sections.get(prefix)
+        if obj is None or name not in {f.name for f in dataclasses.fields(obj)} or dataclasses.is_dataclass(
+                getattr(obj, name)):
+            unknown.append(key)
+            continue
+        setattr(obj, name, value)
     if unknown:
         # a setting this version would silently ignore could change what the weights mean
         raise TLNetError(f"checkpoint config has unknown key(s) {', '.join(unknown)} (written by a newer tlnet?)")
-
-    def build(cls, section):
-        kwargs = dict(LEGACY_VALUES.get(section, {}))
-        for k, v in d.get(section, {}).items():
-            kwargs[k] = tuple(v) if isinstance(v, list) else v  # JSON and old pickles hold lists
-        return cls(**kwargs)
-    cfg = Config(model=build(ModelConfig, "model"), train=build(TrainConfig, "train"), preset=d.get("preset", "custom"))
     try:
         validate(cfg)
     except TLNetError as exc:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import csv
 import io
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -269,86 +270,159 @@ def _frame_rng(seed: int, iteration: int, place: int, global_batch: int) -> np.r
     return np.random.default_rng(key)
 
 
+@dataclass
+class _Run:
+    """What the steps of one :func:`_train` call share: the run's fixed parts and the
+    counters its steps update."""
+
+    cfg: Config
+    ctx: object
+    device: object
+    out: Path
+    data_root: object
+    val_split: str | None
+    model: TLNet
+    net: object  # the model, wrapped for DDP under torchrun
+    optimizer: object
+    scaler: object  # a GradScaler for fp16, else None
+    record: dict  # this call's provenance entry
+    clock: float  # when it began (time.time())
+    total: int  # iterations of the whole schedule
+    stop: int  # iteration this call stops at
+    global_batch: int  # frames per step over all ranks
+    skipped: int  # fp16 steps skipped
+    streak: int = 0  # consecutive skipped steps
+    smoothed: dict = field(default_factory=dict)
+    val_rows: list = field(default_factory=list)
+
+
 def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_split, progress, max_iterations,
            rewrite_config: bool) -> dict:
     from tqdm import tqdm
 
-    last = out / "last.pt"
     main = ctx.main
     if main and rewrite_config:
         atomic_write_text(out / "config.json", cfg.to_json())
     torch.manual_seed(cfg.train.seed)
     if cfg.train.threads:
         torch.set_num_threads(cfg.train.threads)
-    stereo = cfg.model.mode == "stereo"
-    ds = KittiDataset(data_root, split, stereo=stereo)
+    ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo")
     if state is None:
-        cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes)
-        validate(cfg)  # the size comes from the labels: a degenerate set must not reach the checkpoints
-        if main:
-            atomic_write_text(out / "config.json", cfg.to_json())
-    model = TLNet(cfg.model).to(device)
-    model.set_precision(cfg.train.precision, cfg.train.channels_last, notice=main)
-    if ctx.rank > 0:  # its own dropout masks (the weights come from rank 0 through DDP)
-        torch.manual_seed((cfg.train.seed * 1_000_003 + ctx.rank) % 2 ** 63)
-    scaler = amp.grad_scaler(model.precision, device)
+        _set_anchor_size(cfg, ds, out, main)
+    model, scaler = _make_model(cfg, ctx, device)
     total = int(sum(cfg.train.stage_iters))
     start = 0
     optimizer = make_optimizer(model, cfg, 1)
     if state is not None:
-        load_weights(model, state, last, cfg)
-        start = int(state["iteration"])
-        optimizer = make_optimizer(model, cfg, stage_of(start, cfg.train.stage_iters) if start < total else 4)
-        if type(optimizer).__name__ == state["optimizer_kind"]:
-            try:
-                optimizer.load_state_dict(state["optimizer"])
-            except (ValueError, KeyError, TypeError, AttributeError) as exc:
-                raise TLNetError(f"the optimizer state does not fit this model ({type(exc).__name__}: "
-                                 f"{str(exc).splitlines()[0] if str(exc) else ''})", last) from None
-        try:
-            if scaler is not None and state.get("grad_scaler"):
-                scaler.load_state_dict(state["grad_scaler"])
-            ranks = state.get("rank_rng") or []
-            if ctx.distributed and len(ranks) == ctx.world:
-                distributed.set_rng(ranks[ctx.rank], device)
-            elif ctx.main:
-                torch.set_rng_state(state["torch_rng"])
-                if state.get("cuda_rng") and torch.cuda.is_available():
-                    torch.cuda.set_rng_state_all(state["cuda_rng"])
-            else:  # resumed with another number of processes: dropout continues from a fresh key
-                torch.manual_seed((cfg.train.seed * 1_000_003 + ctx.rank + 7919 * start) % 2 ** 63)
-        except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
-            raise TLNetError(f"the checkpoint's random-number or gradient-scaler state is unusable "
-                             f"({type(exc).__name__})", last) from None
-        # rows an interrupted run logged after this checkpoint are logged again below
-        if main:
-            for log in ("metrics.csv", "val.csv"):
-                _drop_rows_after(out / log, start)
+        start, optimizer = _resume(state, out, model, scaler, cfg, ctx, device, total)
     net = distributed.wrap(model, ctx)
+    record, clock = _start_record(out, device, model, cfg, start, main)
+    eligible = _eligible_frames(ds, cfg)
+    cache = FrameCache(ds, cfg.model)
+    stop = total if max_iterations is None else min(total, start + max_iterations)
+    model.train()
+    skipped = int((state.get("extra") or {}).get("skipped_steps", 0)) if state is not None else 0
+    run = _Run(cfg, ctx, device, out, data_root, val_split, model, net, optimizer, scaler, record, clock, total,
+               stop, ctx.world * cfg.train.batch_size, skipped)
+    t0 = time.time()
+    bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
+               disable=not (progress and main), dynamic_ncols=True)
+    jobs = _frame_jobs(cfg, eligible, ctx, start, stop, run.global_batch)
+    for it, (_, batch) in zip(bar, _batches(cache, jobs, cfg.train.workers, cfg.train.batch_size)):
+        stage, step_losses = _step(run, it, batch)
+        _after_step(run, it + 1, stage, step_losses, bar, t0)
+    bar.close()
+    seconds = time.time() - t0
+    _finish(run)
+    return {"iterations": stop - start, "seconds": seconds, "iterations_per_second": (stop - start) / max(seconds, 1e-9),
+            "frames_per_second": (stop - start) * run.global_batch / max(seconds, 1e-9), "losses": run.smoothed,
+            "val": run.val_rows, "config": cfg, "precision": model.precision, "skipped_steps": run.skipped,
+            "world_size": ctx.world, "batch_size": cfg.train.batch_size}
+
+
+def _set_anchor_size(cfg: Config, ds: KittiDataset, out: Path, main: bool) -> None:
+    """A new run's anchor size: the mean size of its classes in the training labels,
+    written with the configuration to RUN/config.json."""
+    cfg.model.anchor_size = class_mean_size(ds, cfg.model.classes)
+    validate(cfg)  # the size comes from the labels: a degenerate set must not reach the checkpoints
+    if main:
+        atomic_write_text(out / "config.json", cfg.to_json())
+
+
+def _make_model(cfg: Config, ctx, device) -> tuple:
+    """(model on ``device`` at the run's precision, its GradScaler or None)."""
+    model = TLNet(cfg.model).to(device)
+    model.set_precision(cfg.train.precision, cfg.train.channels_last, notice=ctx.main)
+    if ctx.rank > 0:  # its own dropout masks (the weights come from rank 0 through DDP)
+        torch.manual_seed((cfg.train.seed * 1_000_003 + ctx.rank) % 2 ** 63)
+    scaler = amp.grad_scaler(model.precision, device)
+    return model, scaler
+
+
+def _resume(state: dict, out: Path, model, scaler, cfg: Config, ctx, device, total: int) -> tuple:
+    """Put last.pt's weights, optimizer, gradient-scaler and random-number states into this
+    run and drop the log rows after it; returns (iteration to continue from, optimizer)."""
+    last = out / "last.pt"
+    load_weights(model, state, last, cfg)
+    start = int(state["iteration"])
+    optimizer = make_optimizer(model, cfg, stage_of(start, cfg.train.stage_iters) if start < total else 4)
+    if type(optimizer).__name__ == state["optimizer_kind"]:
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise TLNetError(f"the optimizer state does not fit this model ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''})", last) from None
+    _restore_rng(state, last, scaler, cfg, ctx, device, start)
+    # rows an interrupted run logged after this checkpoint are logged again below
+    if ctx.main:
+        for log in ("metrics.csv", "val.csv"):
+            _drop_rows_after(out / log, start)
+    return start, optimizer
+
+
+def _restore_rng(state: dict, last: Path, scaler, cfg: Config, ctx, device, start: int) -> None:
+    """The checkpoint's gradient-scaler state and this rank's random-number state."""
+    try:
+        if scaler is not None and state.get("grad_scaler"):
+            scaler.load_state_dict(state["grad_scaler"])
+        ranks = state.get("rank_rng") or []
+        if ctx.distributed and len(ranks) == ctx.world:
+            distributed.set_rng(ranks[ctx.rank], device)
+        elif ctx.main:
+            torch.set_rng_state(state["torch_rng"])
+            if state.get("cuda_rng") and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["cuda_rng"])
+        else:  # resumed with another number of processes: dropout continues from a fresh key
+            torch.manual_seed((cfg.train.seed * 1_000_003 + ctx.rank + 7919 * start) % 2 ** 63)
+    except (TypeError, ValueError, RuntimeError, AttributeError, IndexError) as exc:
+        raise TLNetError(f"the checkpoint's random-number or gradient-scaler state is unusable "
+                         f"({type(exc).__name__})", last) from None
+
+
+def _start_record(out: Path, device, model, cfg: Config, start: int, main: bool) -> tuple:
+    """(this call's provenance entry, its start time); rank 0 adds the entry to the run's."""
     # what produced this run (one entry per tlnet train call; a resumed run adds one)
     record = {**provenance.collect(device, model.precision), "iterations_from": start, "iterations_to": start,
               "wall_s": 0.0, "config": cfg.to_dict()}
     clock = time.time()
     if main:
         provenance.append_run(out, record)
+    return record, clock
+
+
+def _eligible_frames(ds: KittiDataset, cfg: Config) -> list:
+    """Indices of the frames to train on (with ``train.skip_empty``: those holding an object
+    of the model's classes)."""
     names = set(cfg.model.classes)
     eligible = [i for i, fid in enumerate(ds.ids)
                 if not cfg.train.skip_empty or any(t in names for t in ds.labels(fid).types)]
     if not eligible:
         raise TLNetError(f"no frame of the split has a {'/'.join(names)} object", ds.split_file)
-    cache = FrameCache(ds, cfg.model)
-    stop = total if max_iterations is None else min(total, start + max_iterations)
-    model.train()
-    smoothed = {}
-    skipped = int((state.get("extra") or {}).get("skipped_steps", 0)) if state is not None else 0  # fp16 steps skipped
-    streak = 0  # consecutive skipped steps
-    t0 = time.time()
-    per_rank = cfg.train.batch_size
-    global_batch = ctx.world * per_rank
-    bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
-               disable=not (progress and main), dynamic_ncols=True)
-    val_rows = []
+    return eligible
 
+
+def _frame_jobs(cfg: Config, eligible: list, ctx, start: int, stop: int, global_batch: int) -> list:
+    """This rank's [((iteration, place), frame index), ...] for iterations [start, stop)."""
     orders = {}
 
     def frame_index(position):
@@ -360,85 +434,104 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
 
     # this rank's places in each step's global batch, and the frames there
     places = range(ctx.rank, global_batch, ctx.world)
-    jobs = [((it, j), frame_index(it * global_batch + j)) for it in range(start, stop) for j in places]
+    return [((it, j), frame_index(it * global_batch + j)) for it in range(start, stop) for j in places]
 
-    def steps():
-        batch = []
-        for (it, j), inp in frame_stream(cache, jobs, cfg.train.workers):
-            batch.append((j, inp))
-            if len(batch) == per_rank:
-                yield it, batch
-                batch = []
 
-    for it, (_, batch) in zip(bar, steps()):
-        stage = stage_of(it, cfg.train.stage_iters)
-        if stage == 4 and not isinstance(optimizer, torch.optim.SGD):
-            optimizer = make_optimizer(model, cfg, 4)
-        frames, targets = [], []
-        for j, inp in batch:
-            rng = _frame_rng(cfg.train.seed, it, j, global_batch)
-            if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
-                inp = inp.flip()
-            frames.append(inp)
-            targets.append(Targets.of(inp, rng))
-        losses = net(frames, targets, stage=stage)
-        loss = sum(losses.values())
-        # the step's loss terms averaged over every rank's frames: what is logged, and one
-        # finiteness test all ranks agree on
-        terms = distributed.mean(ctx, torch.stack([v.detach().float() for v in losses.values()]))
-        step_losses = dict(zip(losses, terms.tolist()))
-        finite = bool(torch.isfinite(terms).all())
-        # with fp16 an overflow is the GradScaler's to skip (it lowers the scale); a loss that
-        # stays non-finite, or any in fp32/bf16, is a real problem
-        if not finite and (scaler is None or streak >= MAX_SKIPPED_IN_A_ROW):
-            raise TLNetError(f"loss became {sum(step_losses.values())} at iteration {it} (frames "
-                             f"{', '.join(f.frame_id for f in frames)}); lower train.lr or check the data", out)
-        optimizer.zero_grad(set_to_none=True)
-        if scaler is None:
-            loss.backward()
-        else:
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)  # clip (below) and the skip test see the true gradients
-        if cfg.train.grad_clip > 0:
-            for p in model.parameters():
-                if p.grad is not None:
-                    torch.nn.utils.clip_grad_norm_(p, cfg.train.grad_clip)
-        if scaler is None:
-            optimizer.step()
-        else:
-            scale = scaler.get_scale()
-            scaler.step(optimizer)
-            scaler.update()
-            dropped = scaler.get_scale() < scale  # the scale only drops on a skipped step
-            skipped += int(dropped)
-            streak = streak + 1 if dropped else 0
-        for k, v in step_losses.items():
-            smoothed[k] = 0.9 * smoothed.get(k, v) + 0.1 * v
-        done = it + 1
-        if main and (done % cfg.train.log_every == 0 or done == stop):
-            bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in smoothed.items()},
-                             **({"skipped": skipped} if scaler is not None else {})})
-            _log_row(out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
+def _batches(cache: FrameCache, jobs: list, workers: int, per_rank: int):
+    """Yield (iteration, [(place, FrameInput), ...]) of ``per_rank`` frames per step."""
+    batch = []
+    for (it, j), inp in frame_stream(cache, jobs, workers):
+        batch.append((j, inp))
+        if len(batch) == per_rank:
+            yield it, batch
+            batch = []
+
+
+def _step(run: _Run, it: int, batch: list) -> tuple:
+    """One optimisation step on this rank's ``batch`` [(place, FrameInput), ...]; returns
+    (stage, {loss name: the term averaged over every rank's frames})."""
+    cfg = run.cfg
+    stage = stage_of(it, cfg.train.stage_iters)
+    if stage == 4 and not isinstance(run.optimizer, torch.optim.SGD):
+        run.optimizer = make_optimizer(run.model, cfg, 4)
+    frames, targets = [], []
+    for j, inp in batch:
+        rng = _frame_rng(cfg.train.seed, it, j, run.global_batch)
+        if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
+            inp = inp.flip()
+        frames.append(inp)
+        targets.append(Targets.of(inp, rng))
+    losses = run.net(frames, targets, stage=stage)
+    loss = sum(losses.values())
+    # the step's loss terms averaged over every rank's frames: what is logged, and one
+    # finiteness test all ranks agree on
+    terms = distributed.mean(run.ctx, torch.stack([v.detach().float() for v in losses.values()]))
+    step_losses = dict(zip(losses, terms.tolist()))
+    finite = bool(torch.isfinite(terms).all())
+    # with fp16 an overflow is the GradScaler's to skip (it lowers the scale); a loss that
+    # stays non-finite, or any in fp32/bf16, is a real problem
+    if not finite and (run.scaler is None or run.streak >= MAX_SKIPPED_IN_A_ROW):
+        raise TLNetError(f"loss became {sum(step_losses.values())} at iteration {it} (frames "
+                         f"{', '.join(f.frame_id for f in frames)}); lower train.lr or check the data", run.out)
+    _optimise(run, loss)
+    for k, v in step_losses.items():
+        run.smoothed[k] = 0.9 * run.smoothed.get(k, v) + 0.1 * v
+    return stage, step_losses
+
+
+def _optimise(run: _Run, loss) -> None:
+    """Backward pass, optional per-parameter gradient clipping, optimizer step (through the
+    GradScaler for fp16, counting the steps it skips)."""
+    optimizer, scaler = run.optimizer, run.scaler
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is None:
+        loss.backward()
+    else:
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)  # clip (below) and the skip test see the true gradients
+    if run.cfg.train.grad_clip > 0:
+        for p in run.model.parameters():
+            if p.grad is not None:
+                torch.nn.utils.clip_grad_norm_(p, run.cfg.train.grad_clip)
+    if scaler is None:
+        optimizer.step()
+    else:
+        scale = scaler.get_scale()
+        scaler.step(optimizer)
+        scaler.update()
+        dropped = scaler.get_scale() < scale  # the scale only drops on a skipped step
+        run.skipped += int(dropped)
+        run.streak = run.streak + 1 if dropped else 0
+
+
+def _after_step(run: _Run, done: int, stage: int, step_losses: dict, bar, t0: float) -> None:
+    """Log, checkpoint and validate after ``done`` iterations, each when it is due."""
+    cfg, model = run.cfg, run.model
+    if run.ctx.main and (done % cfg.train.log_every == 0 or done == run.stop):
+        bar.set_postfix({"stage": STAGE_NAMES[stage - 1], **{k[:9]: f"{v:.3f}" for k, v in run.smoothed.items()},
+                         **({"skipped": run.skipped} if run.scaler is not None else {})})
+        _log_row(run.out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
                                            **{k: f"{step_losses.get(k, 0.0):.5f}" for k in LOSS_NAMES},
-                                           "precision": model.precision, "skipped_steps": skipped})
-        if done % cfg.train.checkpoint_every == 0 or done == stop:
-            _checkpoint(last, model, optimizer, cfg, done, scaler, skipped, ctx, device, record, clock)
-        if val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < total and stage >= 3:
-            if main:
-                val_rows.append(_validate(model, cfg, data_root, val_split, out, done))
-            distributed.barrier(ctx)
-            model.train()
-    bar.close()
-    seconds = time.time() - t0
-    if stop == total:
-        _checkpoint(out / "final.pt", model, optimizer, cfg, total, scaler, skipped, ctx, device, record, clock)
-        if val_split and main:
-            val_rows.append(_validate(model, cfg, data_root, val_split, out, total))
-    distributed.barrier(ctx)
-    return {"iterations": stop - start, "seconds": seconds, "iterations_per_second": (stop - start) / max(seconds, 1e-9),
-            "frames_per_second": (stop - start) * global_batch / max(seconds, 1e-9), "losses": smoothed,
-            "val": val_rows, "config": cfg, "precision": model.precision, "skipped_steps": skipped,
-            "world_size": ctx.world, "batch_size": per_rank}
+                                           "precision": model.precision, "skipped_steps": run.skipped})
+    if done % cfg.train.checkpoint_every == 0 or done == run.stop:
+        _checkpoint(run.out / "last.pt", model, run.optimizer, cfg, done, run.scaler, run.skipped, run.ctx,
+                    run.device, run.record, run.clock)
+    if (run.val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < run.total
+            and stage >= 3):
+        if run.ctx.main:
+            run.val_rows.append(_validate(model, cfg, run.data_root, run.val_split, run.out, done))
+        distributed.barrier(run.ctx)
+        model.train()
+
+
+def _finish(run: _Run) -> None:
+    """At the end of the schedule: RUN/final.pt and the last validation."""
+    if run.stop == run.total:
+        _checkpoint(run.out / "final.pt", run.model, run.optimizer, run.cfg, run.total, run.scaler, run.skipped,
+                    run.ctx, run.device, run.record, run.clock)
+        if run.val_split and run.ctx.main:
+            run.val_rows.append(_validate(run.model, run.cfg, run.data_root, run.val_split, run.out, run.total))
+    distributed.barrier(run.ctx)
 
 
 def _checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, scaler, skipped: int, ctx,

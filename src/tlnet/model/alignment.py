@@ -1,11 +1,11 @@
 """Stereo depth alignment: move each detected box along its left ray to the depth at which
 the right image matches the left one over the box.
 
-Beyond the paper (``model.stereo_align``, off by default; ``model.align_*`` set the search).
+Beyond the paper (``model.stereo_align``, off by default; ``model.align.*`` set the search).
 Why it exists: TLNet's coherence s_i is a per-channel cosine over the whole RoI, so it says *that* the two views
 disagree but not *which way*, and a box 1 m too far at 20 m moves the right RoI by only
 0.6 px at 832 px. The refinement head therefore learns little depth from it
-(docs/results.md, depth probe). The pixels themselves hold the answer: for the right depth
+(docs/results.md, "Depth probe"). The pixels themselves hold the answer: for the right depth
 every surface point of the car lands in the right image where its colour is. This step
 reads it off directly, with no parameters to train.
 
@@ -36,7 +36,7 @@ third of a pedestrian box's length and width (the box holds the stride and the a
 bicycle a fifth of a cyclist box's width. Rays that meet the box's faces there meet empty
 space in front of the body, and the depth found is the body's surface pushed back by the
 gap: +0.35 m median for true pedestrian and cyclist boxes (benchmarks/stereo_align.py
-``--class``, docs/results.md). So the rays of step 2 meet the box shrunk about its centre to
+``--class``; docs/results.md, "The alignment's surface for pedestrians and cyclists"). So the rays of step 2 meet the box shrunk about its centre to
 the fractions of :data:`SURFACE` (width, length; per class, in the detector), and the box
 returned keeps its own size.
 
@@ -45,17 +45,17 @@ and the depth found is biased by up to half the difference of its length and wid
 heading can be searched too: ``yaws`` headings over 180 degrees, each at a quarter of the
 depth candidates, then finer turns; a box turns only where that lowers the cost by a clear
 fraction (``yaw_gain``), so a detector whose headings are right keeps them (measured:
-benchmarks/stereo_align.py, docs/results.md).
+benchmarks/stereo_align.py; docs/results.md, "Each part").
 
 In the detector (:meth:`tlnet.model.detector.TLNet.align`, after the refinement's NMS) each
 box's score then becomes the geometric mean of itself and its contrast, sqrt(score *
-contrast) (``model.align_rescore``), which lies between the two: a box the right image
+contrast) (``model.align.rescore``), which lies between the two: a box the right image
 confirms clearly at some depth keeps much of its score (a weak one can even rise), one it
 cannot confirm (background, a box without texture or off the right image) ranks lower. (The ranking, and so the AP, is that of the product; the square
 root keeps the scores on a score's scale, so that pictures drawn above a score still show
 the boxes.) Boxes that meet after the move
 (two detections of one car found at different depths) go through a BEV NMS once more
-(``model.align_nms_iou``).
+(``model.align.nms_iou``).
 
 Pixels: the images are the network's inputs (resized, mean-subtracted), so the projections
 are scaled to input pixels with pixel centres kept: ``u_in = (u + 0.5) * sx - 0.5``, the
@@ -171,8 +171,6 @@ def _costs(cands: np.ndarray, fill_dz: np.ndarray, rays: dict, right: torch.Tens
         (uv_r[..., 1] >= 0) & (uv_r[..., 1] <= h_in - 1)
     # a point counts for every candidate or for none, so that the costs compare
     use = hit0 & inside.all(axis=1) & (uv[..., 0] >= 0) & (uv[..., 0] <= w_in - 1)  # (N, M)
-    if rays.get("hidden") is not None:  # points another, nearer object covers
-        use &= ~rays["hidden"]
     with torch.no_grad():
         rv = _sample(right, np.nan_to_num(uv_r))  # (C, N, S, M)
         w = torch.as_tensor(use, dtype=torch.float32, device=lv.device)  # (N, M)
@@ -212,10 +210,103 @@ def _best(cost: np.ndarray, shifts: np.ndarray, min_contrast: float) -> tuple:
     return best, ok & inner & (contrast >= min_contrast), np.nan_to_num(contrast), ok & ~inner
 
 
+class _Search:
+    """What every depth search of one frame's alignment shares: the projections into the
+    input pixels, the left camera's rays through a box's grid of pixels, the right image and
+    the search's constants (:func:`align_depth`'s arguments)."""
+
+    def __init__(self, left: torch.Tensor, right: torch.Tensor, P2: np.ndarray, P3: np.ndarray, image_size,
+                 steps: int, grid, region, truncate: float, min_contrast: float):
+        self.left, self.right, self.P2 = left, right, P2
+        self.steps, self.truncate, self.min_contrast = steps, truncate, min_contrast
+        self.h_in, self.w_in = left.shape[-2:]
+        self.P2i = input_projection(P2, image_size, (self.w_in, self.h_in))
+        self.P3i = input_projection(P3, image_size, (self.w_in, self.h_in))
+        gy, gx = self.grid = grid
+        self.fx = region[0] + (region[2] - region[0]) * (np.arange(gx) + 0.5) / gx
+        self.fy = region[1] + (region[3] - region[1]) * (np.arange(gy) + 0.5) / gy
+        self.centre = camera_center(self.P2i)  # the same centre as P2's: the resize only scales pixels
+        self.Minv = np.linalg.inv(self.P2i[:, :3])
+        self.enough = 0.25 * gx * gy  # fewer points on the box than this: no alignment
+
+    def rays(self, base: np.ndarray) -> dict:
+        """1-2. pixels of the lower, inner part of each (B, 7) box's left projection (input
+        pixels), their rays from the left camera centre and their depths on the box."""
+        n, (gy, gx) = len(base), self.grid
+        b2d = project_box3d_to_2d(base, self.P2i, (self.w_in, self.h_in))[0]
+        bw, bh = b2d[:, 2] - b2d[:, 0], b2d[:, 3] - b2d[:, 1]
+        u = b2d[:, 0, None, None] + bw[:, None, None] * self.fx[None, None, :]
+        v = b2d[:, 1, None, None] + bh[:, None, None] * self.fy[None, :, None]
+        u, v = np.broadcast_arrays(u, v)
+        uv = np.stack([u, v], axis=-1).reshape(n, gy * gx, 2)  # (N, M, 2)
+        dirs = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=-1) @ self.Minv.T
+        t0 = ray_box_depth(self.centre, dirs, base)  # (N, M)
+        return {"centre": self.centre, "dirs": dirs, "uv": uv, "hit0": np.isfinite(t0),
+                "z0": self.centre[2] + t0 * dirs[..., 2], "P3i": self.P3i, "lv": _sample(self.left, np.nan_to_num(uv))}
+
+    def curve(self, base: np.ndarray, sh: np.ndarray) -> tuple:
+        """3-4. costs (B, S) of (B, 7) boxes slid by shifts (B, S), NaN where too few points
+        count, and :func:`_best` of them."""
+        slid = slide_along_ray(np.repeat(base, self.steps, axis=0), self.P2, sh.reshape(-1))
+        cost, count = _costs(slid.reshape(len(base), self.steps, 7), sh, self.rays(base), self.right, self.truncate)
+        cost[count < self.enough] = np.nan
+        return (cost, *_best(cost, sh, self.min_contrast))
+
+    def depth(self, base: np.ndarray, sh: np.ndarray) -> tuple:
+        """5. (dz, clear, cost, contrast, shifts searched) of (B, 7) boxes over shifts (B, S)."""
+        cost, best, clear, contrast, edge = self.curve(base, sh)
+        # a minimum at an end of the span: once more over a span centred on that end
+        e = np.flatnonzero(edge)
+        if len(e):
+            centre_dz = sh[e, 0] + (sh[e, -1] - sh[e, 0]) * (np.argmin(cost[e], axis=1) > 0)
+            sh2 = sh[e] + centre_dz[:, None]
+            cost2, best2, clear2, contrast2, _ = self.curve(base[e], sh2)
+            best[e], clear[e], contrast[e], cost[e] = best2, clear2, contrast2, cost2
+            sh = sh.copy()
+            sh[e] = sh2
+        return np.where(clear, best, 0.0), clear, cost, contrast, sh
+
+
+def _heading_rounds(yaws: int, yaw_gain: float, coarse: np.ndarray) -> list:
+    """The heading search's rounds, (turns, depth candidates or None, gain asked): a coarse
+    round over 180 degrees (every heading at the ``coarse`` (N, S') depths: a wrong heading
+    biases the depth found with it), then two finer ones around the heading kept, which gain
+    less than a coarse turn and are asked a quarter of ``yaw_gain``."""
+    if yaws <= 0:
+        return []
+    step = np.pi / yaws
+    return [(np.arange(yaws) * step, coarse, yaw_gain), (np.array([0.0, -1, 1, -0.5, 0.5]) * step, None, yaw_gain / 4),
+            (np.array([0.0, -0.25, 0.25]) * step, None, yaw_gain / 4)]
+
+
+def _best_turns(search: _Search, boxes, dz, moved, rays, turns, depths, gain) -> tuple:
+    """One heading round: each of the (N, 7) boxes (at its depth change dz where ``moved``)
+    tried at each of ``turns``, on the pixels of the ``rays`` of the box as it was given.
+    Returns (N,) whether a turn lowers the cost by ``gain``, (N,) the index of the best turn."""
+    n = len(boxes)
+    at = boxes.copy()
+    at[moved] = slide_along_ray(boxes[moved], search.P2, dz[moved])
+    base = boxes if depths is not None else at
+    d = depths if depths is not None else np.zeros((n, 1))
+    fill = d if depths is not None else dz[:, None]
+    k = d.shape[1]
+    cands = np.repeat(base[:, None], len(turns), axis=1)
+    cands[..., 6] += turns[None]
+    cands = slide_along_ray(np.repeat(cands.reshape(-1, 7), k, axis=0), search.P2,
+                            np.tile(np.repeat(d, len(turns), axis=0), (1, 1)).reshape(-1))
+    cands = cands.reshape(n, len(turns) * k, 7)
+    ycost, count = _costs(cands, np.repeat(fill, len(turns), axis=0).reshape(n, len(turns) * k), rays,
+                          search.right, search.truncate)
+    ycost = ycost.reshape(n, len(turns), k).min(axis=2)  # each heading at its best depth
+    ok = np.isfinite(ycost).all(axis=1) & (count >= search.enough)
+    j = np.argmin(np.where(ok[:, None], ycost, np.inf), axis=1)
+    return ok & (ycost[np.arange(n), j] <= (1.0 - gain) * ycost[:, 0]), j
+
+
 def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: np.ndarray, P3: np.ndarray,
                 image_size, range_m: float = 2.0, range_frac: float = 0.1, steps: int = 41, grid=(8, 16),
                 region=(0.15, 0.5, 0.85, 0.95), truncate: float = 30.0, min_contrast: float = 0.05,
-                yaws: int = 0, yaw_gain: float = 0.03, occlusion: bool = False, surface=None) -> AlignResult:
+                yaws: int = 0, yaw_gain: float = 0.03, surface=None) -> AlignResult:
     """Stereo depth alignment of (N, 7) boxes (module docstring).
 
     left, right: (C, H_in, W_in) images of one frame (the network inputs); P2, P3: (3, 4)
@@ -229,9 +320,6 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     quarter of the depth candidates (a wrong heading biases the depth found with it). The
     returned cost and shifts are those of the last depth search.
 
-    ``occlusion``: afterwards, a box whose points (a tenth or more) see another detection
-    more than a metre nearer first has its depth searched again without those points.
-
     ``surface``: (N, 2) fractions of each box's width and length that the rays meet (module
     docstring; :func:`surface_fractions`); None: the whole box.
     """
@@ -239,10 +327,7 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     size = boxes[:, 3:6].copy()
     if surface is not None:  # searched as the shrunk box; returned with its own size (at the end)
         boxes[:, 4:6] *= np.asarray(surface, dtype=np.float64).reshape(-1, 2)
-    given = boxes.copy()
     n = len(boxes)
-    h_in, w_in = left.shape[-2:]
-    P2i, P3i = input_projection(P2, image_size, (w_in, h_in)), input_projection(P3, image_size, (w_in, h_in))
     # never nearer than 30 % of the box's distance to the camera plane: a near car's nearest
     # candidates would throw its points out of the right image (and the box onto the camera)
     reach = np.minimum(np.maximum(range_m, range_frac * boxes[:, 2]), 0.3 * np.maximum(boxes[:, 2], 0.0)) \
@@ -250,90 +335,21 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     shifts = np.linspace(-1.0, 1.0, steps)[None] * reach[:, None]  # (N, S)
     if n == 0:
         return AlignResult(boxes.copy(), np.zeros(0), np.zeros(0, bool), shifts, np.zeros((0, steps)), np.zeros(0))
-    gy, gx = grid
-    fx = region[0] + (region[2] - region[0]) * (np.arange(gx) + 0.5) / gx
-    fy = region[1] + (region[3] - region[1]) * (np.arange(gy) + 0.5) / gy
-    centre = camera_center(P2i)  # the same centre as P2's: the resize only scales pixels
-    Minv = np.linalg.inv(P2i[:, :3])
-    enough = 0.25 * gx * gy  # fewer points on the box than this: no alignment
-
-    def make_rays(base: np.ndarray) -> dict:
-        """1-2. pixels of the lower, inner part of each box's left projection (input pixels),
-        their rays from the left camera centre and their depths on the box."""
-        n = len(base)
-        b2d = project_box3d_to_2d(base, P2i, (w_in, h_in))[0]
-        bw, bh = b2d[:, 2] - b2d[:, 0], b2d[:, 3] - b2d[:, 1]
-        u = b2d[:, 0, None, None] + bw[:, None, None] * fx[None, None, :]
-        v = b2d[:, 1, None, None] + bh[:, None, None] * fy[None, :, None]
-        u, v = np.broadcast_arrays(u, v)
-        uv = np.stack([u, v], axis=-1).reshape(n, gy * gx, 2)  # (N, M, 2)
-        dirs = np.concatenate([uv, np.ones(uv.shape[:2] + (1,))], axis=-1) @ Minv.T
-        t0 = ray_box_depth(centre, dirs, base)  # (N, M)
-        return {"centre": centre, "dirs": dirs, "uv": uv, "hit0": np.isfinite(t0), "z0": centre[2] + t0 * dirs[..., 2],
-                "P3i": P3i, "lv": _sample(left, np.nan_to_num(uv))}
-
-    def depth_search(base: np.ndarray, sh: np.ndarray, hidden=None):
-        """(dz, clear, cost, contrast, shifts searched) of boxes (B, 7) over shifts (B, S);
-        ``hidden`` (B, M): points left out."""
-        b = len(base)
-        slid = slide_along_ray(np.repeat(base, steps, axis=0), P2, sh.reshape(-1)).reshape(b, steps, 7)
-        rays_b = make_rays(base)
-        rays_b["hidden"] = hidden
-        cost, count = _costs(slid, sh, rays_b, right, truncate)
-        cost[count < enough] = np.nan
-        best, clear, contrast, edge = _best(cost, sh, min_contrast)
-        # a minimum at an end of the span: once more over a span centred on that end
-        e = np.flatnonzero(edge)
-        if len(e):
-            centre_dz = sh[e, 0] + (sh[e, -1] - sh[e, 0]) * (np.argmin(cost[e], axis=1) > 0)
-            sh2 = sh[e] + centre_dz[:, None]
-            slid = slide_along_ray(np.repeat(base[e], steps, axis=0), P2, sh2.reshape(-1)).reshape(len(e), steps, 7)
-            rays_e = make_rays(base[e])
-            rays_e["hidden"] = None if hidden is None else hidden[e]
-            cost2, count2 = _costs(slid, sh2, rays_e, right, truncate)
-            cost2[count2 < enough] = np.nan
-            best2, clear2, contrast2, _ = _best(cost2, sh2, min_contrast)
-            best[e], clear[e], contrast[e], cost[e] = best2, clear2, contrast2, cost2
-            sh = sh.copy()
-            sh[e] = sh2
-        return np.where(clear, best, 0.0), clear, cost, contrast, sh
-
+    search = _Search(left, right, P2, P3, image_size, steps, grid, region, truncate, min_contrast)
     # 3-5. the depth with the lowest cost, where the minimum is clear
-    dz, moved, cost, contrast, searched = depth_search(boxes, shifts)
-    # headings, searched jointly with the depth: a coarse round over 180 degrees (every heading
-    # at a coarse set of depths: a wrong heading biases the depth found with it), then a fine
-    # one around the heading kept; always on the pixels of the detection as it was given
-    rays = make_rays(boxes)
-    step = np.pi / max(yaws, 1)
+    dz, moved, cost, contrast, searched = search.depth(boxes, shifts)
+    # headings, searched jointly with the depth; always on the pixels of the detection as given
+    rays = search.rays(boxes)
     coarse = np.linspace(-1.0, 1.0, 2 * (steps // 8) + 1)[None] * reach[:, None]  # (N, S'), S' odd: dz = 0 in it
-    # (a fine turn gains less than a coarse one: a quarter of yaw_gain is asked of it)
-    rounds = [(np.arange(yaws) * step, coarse, yaw_gain), (np.array([0.0, -1, 1, -0.5, 0.5]) * step, None, yaw_gain / 4),
-              (np.array([0.0, -0.25, 0.25]) * step, None, yaw_gain / 4)] if yaws > 0 else []
-    for turns, depths, gain in rounds:  # turn 0 first: the box as it is
-        at = boxes.copy()
-        at[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
-        base = boxes if depths is not None else at
-        d = depths if depths is not None else np.zeros((n, 1))
-        fill = d if depths is not None else dz[:, None]
-        k = d.shape[1]
-        cands = np.repeat(base[:, None], len(turns), axis=1)
-        cands[..., 6] += turns[None]
-        cands = slide_along_ray(np.repeat(cands.reshape(-1, 7), k, axis=0), P2,
-                                np.tile(np.repeat(d, len(turns), axis=0), (1, 1)).reshape(-1))
-        cands = cands.reshape(n, len(turns) * k, 7)
-        ycost, count = _costs(cands, np.repeat(fill, len(turns), axis=0).reshape(n, len(turns) * k), rays, right,
-                              truncate)
-        ycost = ycost.reshape(n, len(turns), k).min(axis=2)  # each heading at its best depth
-        ok = np.isfinite(ycost).all(axis=1) & (count >= enough)
-        j = np.argmin(np.where(ok[:, None], ycost, np.inf), axis=1)
-        turn = ok & (ycost[np.arange(n), j] <= (1.0 - gain) * ycost[:, 0])
+    for turns, depths, gain in _heading_rounds(yaws, yaw_gain, coarse):  # turn 0 first: the box as it is
+        turn, j = _best_turns(search, boxes, dz, moved, rays, turns, depths, gain)
         if not turn.any():
             continue
         # the depth again, for the turned boxes only; a new heading stays only with a clear depth
         idx = np.flatnonzero(turn)
         turned = boxes[idx].copy()
         turned[:, 6] = wrap_angle(turned[:, 6] + turns[j[idx]])
-        dz2, clear2, cost2, contrast2, searched2 = depth_search(turned, shifts[idx])
+        dz2, clear2, cost2, contrast2, searched2 = search.depth(turned, shifts[idx])
         idx, turned = idx[clear2], turned[clear2]
         boxes[idx], dz[idx], moved[idx], cost[idx], contrast[idx] = turned, dz2[clear2], True, cost2[clear2], \
             contrast2[clear2]
@@ -341,41 +357,5 @@ def align_depth(boxes: np.ndarray, left: torch.Tensor, right: torch.Tensor, P2: 
     out = boxes.copy()
     if moved.any():
         out[moved] = slide_along_ray(boxes[moved], P2, dz[moved])
-    if occlusion and n > 1:
-        # 6. points whose ray meets another detection (at the depth just found for it) more than
-        # a metre before this box as it was given see that object, not this one: search the
-        # depth again without them. A detection covering nearly the same image box is taken
-        # for another guess at the same object, not an occluder.
-        hidden = _hidden(given, out, make_rays(boxes), centre, P2i, (w_in, h_in))
-        redo = np.flatnonzero(hidden.mean(axis=1) >= 0.1)
-        if len(redo):
-            dz2, clear2, cost2, contrast2, searched2 = depth_search(boxes[redo], shifts[redo], hidden[redo])
-            dz[redo], moved[redo], cost[redo], contrast[redo], searched[redo] = \
-                dz2, clear2, cost2, contrast2, searched2
-            out[redo] = boxes[redo]
-            back = redo[clear2]
-            out[back] = slide_along_ray(boxes[back], P2, dz[back])
-    out[:, 3:6] = size  # the occlusion step above compares the searched (shrunk) boxes
+    out[:, 3:6] = size
     return AlignResult(out, dz, moved, searched, cost, contrast)
-
-
-def _hidden(given: np.ndarray, others: np.ndarray, rays: dict, centre: np.ndarray, P2i: np.ndarray, size,
-            margin: float = 1.0, same_iou: float = 0.5, chunk: int = 32) -> np.ndarray:
-    """(N, M) whether each ray of box i (of ``given``, the rays of ``rays``) first meets another
-    box j of ``others`` more than ``margin`` m before it meets given box i (j's left image box
-    overlapping i's by less than ``same_iou``: a near-copy of i is another guess at the same
-    object)."""
-    from ..geometry import iou_2d
-
-    n, dirs, boxes = len(given), rays["dirs"], others
-    overlap = iou_2d(project_box3d_to_2d(given, P2i, size)[0], project_box3d_to_2d(others, P2i, size)[0])
-    other = ~np.eye(n, dtype=bool) & (np.nan_to_num(overlap, nan=1.0) < same_iou)
-    own = ray_box_depth(centre, dirs, given)  # (N, M)
-    hidden = np.zeros(own.shape, bool)
-    for j0 in range(0, n, chunk):
-        js = np.arange(j0, min(n, j0 + chunk))
-        t = ray_box_depth(centre, dirs, np.broadcast_to(boxes[js][None], (n, len(js), 7)))  # (N, J, M)
-        with np.errstate(invalid="ignore"):
-            before = np.isfinite(t) & ~(t >= np.nan_to_num(own, nan=np.inf)[:, None] - margin)
-        hidden |= (before & other[:, js, None]).any(axis=1)
-    return hidden

@@ -31,7 +31,7 @@ class FrameBatchNorm(nn.BatchNorm2d):
 
     Batch statistics in training *and* inference: with batch size 1 (the paper's) the
     running averages drift from the per-image statistics the heads were trained on, which
-    measurably broke inference (docs/results.md). For stereo a frame is the left/right pair
+    broke inference. For stereo a frame is the left/right pair
     in both cases, so training and inference see the same statistics. A batch of F frames
     (F * images_per_frame images, frame by frame) gets each frame's statistics; a batch of
     one frame runs the library's BatchNorm. Same parameters (and state_dict keys) as

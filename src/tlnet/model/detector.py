@@ -35,19 +35,19 @@ import torch
 from torch import nn
 from torchvision.ops import roi_align
 
-from ..config import SMALL_CLASSES, ModelConfig, class_anchor_cap, class_sizes, class_stride, refine_iou_small
-from ..geometry import project_box3d_to_2d_torch, slide_along_ray, wrap_angle
+from ..config import ModelConfig, class_anchor_cap, class_sizes, class_stride
+from ..geometry import project_box3d_to_2d_torch
 from . import precision as amp
 from .alignment import align_depth, surface_fractions
-from .anchors import (anchor_grid, centre_cells, decode_refine, encode_refine, encode_rpn, frame_anchors,
-                      objectness_targets, to_axis_aligned)
+from .anchors import (anchor_grid, centre_cells, encode_refine, encode_rpn, frame_anchors, objectness_targets,
+                      to_axis_aligned)
 from .backbone import VGGPyramid
 from .coherence import fuse, fused_channels
 from .heads import GEOMETRY_FEATURES, RefineHead, RPNHead, box_geometry
 from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
-from .matching import centre_match, match, sample, sample_per_class
+from .matching import depth_jitter, refine_targets, rpn_targets, sample, sample_rpn
 from .postprocess import after_alignment, class_rows, nms_topk, proposals, refined_boxes, select
 
 CELL = 32  # pool5 stride in input pixels
@@ -77,8 +77,7 @@ class TLNet(nn.Module):
         self.bottleneck = nn.Sequential(nn.Conv2d(cfg.pyramid_channels, cfg.rpn_channels, 1), nn.ReLU(inplace=True))
         rpn_c = fused_channels(cfg.rpn_channels, cfg.fusion_rpn) if self.stereo else cfg.rpn_channels
         ref_c = fused_channels(cfg.pyramid_channels, cfg.fusion_refine) if self.stereo else cfg.pyramid_channels
-        self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout,
-                           len(cfg.classes) if cfg.rpn_class_outputs else 1)
+        self.rpn = RPNHead(rpn_c * cfg.rpn_roi_size ** 2, cfg.rpn_fc, cfg.dropout)
         ref_c *= 2 if cfg.refine_context else 1  # the grown crops' channels join the tight ones'
         self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
                                  cfg.refine_fc_layers, cfg.dropout,
@@ -139,9 +138,9 @@ class TLNet(nn.Module):
 
     def run_rpn(self, x: torch.Tensor, labels: np.ndarray) -> tuple:
         """The RPN head on (A, ...) RoI features of anchors of classes (A,): ((A, 2) logits,
-        (A, 6) offsets), each anchor's own class's block under ``rpn_class_outputs``."""
-        logits, deltas = self.run_head(self.rpn, x)
-        return class_rows(logits, labels, 2), class_rows(deltas, labels, 6)  # one block: as they are
+        (A, 6) offsets), one objectness and one set of offsets for every class (the anchor's
+        size says which class it looks for)."""
+        return self.run_head(self.rpn, x)
 
     def features(self, frames) -> tuple:
         """The CNN on a batch (a FrameInput or a list of them): (pool5, feature map, objectness
@@ -289,9 +288,9 @@ class TLNet(nn.Module):
         if len(pool) == 0:
             return (pool, label) if with_classes else pool
         p = prob[cells[:, 0], cells[:, 1]]
-        keep = p >= cfg.objectness_threshold
+        keep = p >= cfg.objectness.threshold
         if not keep.any():
-            keep = p >= cfg.objectness_fallback
+            keep = p >= cfg.objectness.fallback
         idx = np.flatnonzero(keep)
         chosen = []
         for k, name in enumerate(cfg.classes):
@@ -309,8 +308,9 @@ class TLNet(nn.Module):
         ``gt`` (default: the frame's own labels)."""
         cfg = self.cfg
         boxes, box2d = (inp.gt_boxes, inp.gt_box2d) if gt is None else (gt.boxes, gt.box2d)
-        target = objectness_targets(boxes, box2d, inp.P2, inp.image_size, self.input_size, cfg.objectness_rule,
-                                    cfg.objectness_radius, cfg.objectness_box_fraction, CELL)
+        o = cfg.objectness
+        target = objectness_targets(boxes, box2d, inp.P2, inp.image_size, self.input_size, o.rule, o.radius,
+                                    o.box_fraction, CELL)
         logits = logits[0] if logits.dim() == 4 else logits
         return _objectness_loss(logits, torch.from_numpy(target).long().to(logits.device))
 
@@ -371,8 +371,6 @@ class TLNet(nn.Module):
         """Losses of one frame of the batch. rpn_map, ref_map: (V, C, H_in, W_in), the frame's
         own views of the batch's maps (one split of them: each frame's RoIAlign backward then
         writes a gradient the size of its own maps, not of the whole batch's)."""
-        cfg = self.cfg
-        rng, gt, gt_labels = tgt.rng, tgt.boxes, tgt.labels
         with self._part("objectness loss"):
             losses = {"objectness": self.objectness_loss(obj_logits, inp, tgt)}
         if stage < 2:
@@ -385,11 +383,25 @@ class TLNet(nn.Module):
                 if stage >= 3:
                     losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
                 return losses
-            pos, neg, best = self.match_rpn(anchors, anchor_labels, gt, gt_labels)
-            pos_idx, neg_idx = self.sample_rpn(pos, neg, anchor_labels, rng)
-            sel = np.concatenate([pos_idx, neg_idx])
             # every anchor is projected once; the sampled ones and (stage 3) all of them are cropped
             rois = self.project_rois(anchors, inp)
+        losses.update(self._rpn_losses(inp, tgt, anchors, anchor_labels, rois, rpn_map, zero))
+        if stage < 3:
+            return losses
+        # ---- refinement: proposals from every anchor (no gradient flows into them)
+        props = self.training_proposals(anchors, anchor_labels, rois, rpn_map, inp)
+        losses.update(self._refine_losses(inp, tgt, props, ref_map, zero))
+        return losses
+
+    def _rpn_losses(self, inp: FrameInput, tgt: Targets, anchors: np.ndarray, anchor_labels: np.ndarray,
+                    rois: torch.Tensor, rpn_map, zero) -> dict:
+        """The RPN's two terms on a sampled mini-batch of the (A, 7) kept anchors of classes
+        (A,), whose (V, A, 5) RoIs :meth:`project_rois` gave."""
+        cfg, gt = self.cfg, tgt.boxes
+        with self._part("anchors + RPN targets"):
+            pos, neg, best = rpn_targets(cfg, anchors, anchor_labels, gt, tgt.labels)
+            pos_idx, neg_idx = sample_rpn(cfg, pos, neg, anchor_labels, tgt.rng)
+            sel = np.concatenate([pos_idx, neg_idx])
         with self._part("RPN RoIAlign + fusion (sampled)"):
             x = self.roi_features(rpn_map, None, inp, "rpn", rois[:, torch.from_numpy(sel).to(self.device)])
         with self._part("RPN head + loss"):
@@ -397,30 +409,30 @@ class TLNet(nn.Module):
             s_logits, s_deltas = self.run_rpn(x, anchor_labels[sel])
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             labels[: len(pos_idx)] = 1
-            losses["rpn_cls"] = balanced_ce(s_logits, labels)
+            losses = {"rpn_cls": balanced_ce(s_logits, labels), "rpn_reg": zero}
             if len(pos_idx):
                 t = encode_rpn(to_axis_aligned(anchors[pos_idx]), to_axis_aligned(gt)[best[pos_idx]])
                 losses["rpn_reg"] = RPN_REG_WEIGHT * smooth_l1(s_deltas[: len(pos_idx)],
                                                                torch.from_numpy(t).float().to(self.device))
-            else:
-                losses["rpn_reg"] = zero
-        if stage < 3:
-            return losses
-        # ---- refinement: proposals from every anchor (no gradient flows into them)
-        props = self.training_proposals(anchors, anchor_labels, rois, rpn_map, inp)
+        return losses
+
+    def _refine_losses(self, inp: FrameInput, tgt: Targets, props: np.ndarray, ref_map, zero) -> dict:
+        """The refinement's three terms on a sampled mini-batch of the (K, 7) training proposals
+        (:meth:`training_proposals`) and the ground truths, plus the ground truths slid in depth
+        (:func:`~tlnet.model.matching.depth_jitter`) for the box regression."""
+        cfg, rng, gt, gt_labels = self.cfg, tgt.rng, tgt.boxes, tgt.labels
         with self._part("refinement targets"):
-            props, pos, neg, best = self.match_refine(props, gt, rng, gt_labels)
+            props, pos, neg, best = refine_targets(cfg, props, gt)
             pos_idx, neg_idx = sample(pos, neg, cfg.refine_batch, cfg.refine_pos_fraction, rng)
             sel = np.concatenate([pos_idx, neg_idx])
             # ground truths slid along the left ray (depth errors the left image alone barely
             # shows): box regression rows only, each against its own ground truth; the
             # classification keeps the proposals' distribution
-            jitter, jitter_gt = self.depth_jitter(gt, inp, rng)
+            jitter, jitter_gt = depth_jitter(cfg, gt, inp.P2, rng)
             reg_boxes = np.concatenate([props[pos_idx], jitter], axis=0)
             reg_gt = np.concatenate([best[pos_idx], jitter_gt])
         if len(sel) == 0:
-            losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
-            return losses
+            return {"refine_cls": zero, "refine_box": zero, "refine_ori": zero}
         with self._part("refinement RoIAlign + fusion"):
             x, geo = self.refine_features(ref_map, np.concatenate([props[sel], jitter], axis=0), inp)
         with self._part("refinement head + loss"):
@@ -428,7 +440,7 @@ class TLNet(nn.Module):
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             # label k + 1 = cfg.classes[k]; 0 background
             labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
-            losses["refine_cls"] = balanced_ce(cls[: len(sel)], labels, cfg.refine_class_balance)
+            losses = {"refine_cls": balanced_ce(cls[: len(sel)], labels), "refine_box": zero, "refine_ori": zero}
             if len(reg_boxes):
                 t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation)).float()
                 t = t.to(self.device)
@@ -439,8 +451,6 @@ class TLNet(nn.Module):
                 row_cls = gt_labels[reg_gt]
                 losses["refine_box"] = REFINE_BOX_WEIGHT * smooth_l1(class_rows(box[rows], row_cls, 6), t[:, :6])
                 losses["refine_ori"] = REFINE_ORI_WEIGHT * smooth_l1(class_rows(ori[rows], row_cls, 2), t[:, 6:])
-            else:
-                losses.update(refine_box=zero, refine_ori=zero)
         return losses
 
     def training_proposals(self, anchors: np.ndarray, anchor_labels: np.ndarray, rois: torch.Tensor,
@@ -463,97 +473,20 @@ class TLNet(nn.Module):
         with self._part("proposals"):
             return proposals(anchors, logits, deltas, self.cfg, anchor_labels)[0]
 
-    def match_rpn(self, anchors: np.ndarray, anchor_labels: np.ndarray, gt: np.ndarray, gt_labels: np.ndarray) -> tuple:
-        """The RPN's targets of (A, 7) anchors of classes (A,) against (G, 7) ground truths of
-        classes (G,): :func:`match`'s (pos, neg, best). An anchor learns the objects of its own
-        class (its size is that class's mean); each object keeps its best anchor."""
-        cfg = self.cfg
-        return match(anchors, gt, cfg.rpn_pos_iou, cfg.rpn_neg_iou, keep_best=True,
-                     box_labels=anchor_labels, gt_labels=gt_labels)
-
-    def match_refine(self, props: np.ndarray, gt: np.ndarray, rng: np.random.Generator,
-                     gt_labels: np.ndarray | None = None) -> tuple:
-        """The refinement's training boxes and targets: the (K, 7) RPN proposals, then the (G, 7)
-        ground truths (``add_gt_proposals``), then their ``refine_gt_copies``, matched to the
-        ground truth of any class (the refinement tells which it is). A box whose best ground
-        truth is a Pedestrian or Cyclist (``gt_labels`` (G,) class indices; None: all the first
-        class) is judged by the small classes' thresholds (:func:`refine_iou_small`), and with
-        ``refine_centre_radius`` a box centred on a Pedestrian or Cyclist is its positive
-        whatever its IoU (:func:`tlnet.model.matching.centre_match`).
-
-        Returns (boxes (N, 7), pos (N,), neg (N,), best (N,)), as :func:`match`."""
-        cfg = self.cfg
-        if cfg.add_gt_proposals and len(gt):
-            props = np.concatenate([props, gt], axis=0)
-        if cfg.refine_gt_copies and len(gt):
-            props = np.concatenate([props, self.gt_copies(gt, rng)], axis=0)
-        labels = np.zeros(len(gt), np.int64) if gt_labels is None else np.asarray(gt_labels, np.int64)
-        small = np.array([cfg.classes[k] in SMALL_CLASSES for k in labels], bool)
-        pos_iou, neg_iou = cfg.refine_pos_iou, cfg.refine_neg_iou
-        pos_small, neg_small = refine_iou_small(cfg)
-        if (pos_small, neg_small) != (pos_iou, neg_iou):
-            pos_iou, neg_iou = np.where(small, pos_small, pos_iou), np.where(small, neg_small, neg_iou)
-        pos, neg, best = match(props, gt, pos_iou, neg_iou)
-        return (props, *centre_match(props, gt, cfg.refine_centre_radius, small, pos, neg, best))
-
-    def sample_rpn(self, pos: np.ndarray, neg: np.ndarray, anchor_labels: np.ndarray, rng) -> tuple:
-        """The RPN's training mini-batch among (A,) anchors: (positive indices, negative
-        indices), per class where ``rpn_sample_per_class`` holds and the model has several."""
-        cfg = self.cfg
-        if cfg.rpn_sample_per_class and len(cfg.classes) > 1:
-            return sample_per_class(pos, neg, anchor_labels, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
-        return sample(pos, neg, cfg.rpn_batch, cfg.rpn_pos_fraction, rng)
-
-    def depth_jitter(self, gt: np.ndarray, inp: FrameInput, rng: np.random.Generator) -> tuple:
-        """Training proposals that are ground truths at the wrong depth: ``refine_jitter_copies``
-        per box, slid along the left camera's ray (the box looks the same in the left image)
-        by a depth uniform in +-``refine_depth_jitter`` m, kept in front of the camera.
-
-        Returns ((G * copies, 7) boxes, (G * copies,) index of each one's ground truth)."""
-        cfg = self.cfg
-        k = cfg.refine_jitter_copies
-        if k == 0 or cfg.refine_depth_jitter <= 0 or len(gt) == 0:
-            return np.zeros((0, 7)), np.zeros(0, np.int64)
-        src = np.repeat(np.arange(len(gt)), k)
-        dz = rng.uniform(-cfg.refine_depth_jitter, cfg.refine_depth_jitter, len(src))
-        dz = np.maximum(dz, cfg.anchor_min_depth - gt[src, 2])  # never behind the nearest anchor depth
-        return slide_along_ray(gt[src], inp.P2, dz), src
-
-    def gt_copies(self, gt: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Training proposals near the (G, 7) ground truths: ``refine_gt_copies`` per box, the
-        bottom centre moved in the box's own frame by up to ``refine_gt_shift`` x its length
-        (along its heading) and x its width (across), each size scaled by up to +-10 % and the
-        heading turned by up to +-15 degrees, all uniform; the bottom stays at its height.
-
-        Returns (G * copies, 7) boxes, those of ground truth i at rows i * copies ...; they are
-        matched like any proposal, so only the ones close enough become positives."""
-        cfg = self.cfg
-        src = gt[np.repeat(np.arange(len(gt)), cfg.refine_gt_copies)].copy()
-        n, s = len(src), cfg.refine_gt_shift
-        along, across = rng.uniform(-s, s, n) * src[:, 5], rng.uniform(-s, s, n) * src[:, 4]
-        # KITTI's heading ry turns the box's length axis from camera x towards -z
-        c, si = np.cos(src[:, 6]), np.sin(src[:, 6])
-        src[:, 0] += along * c + across * si
-        src[:, 2] += -along * si + across * c
-        src[:, 3:6] *= rng.uniform(0.9, 1.1, (n, 3))
-        src[:, 6] = wrap_angle(src[:, 6] + rng.uniform(-np.pi / 12, np.pi / 12, n))
-        return src
-
     # ------------------------------------------------------------------ inference
 
     def align(self, boxes: np.ndarray, inp: FrameInput, labels: np.ndarray | None = None):
         """Stereo depth alignment of (N, 7) boxes on the frame's input pair
         (:func:`tlnet.model.alignment.align_depth`, with the config's search span); ``labels``
-        (N,): class indices into cfg.classes, for each class's surface (``align_surface``;
+        (N,): class indices into cfg.classes, for each class's surface (``align.surface``;
         None: every box is of the first class)."""
-        cfg = self.cfg
+        cfg, a = self.cfg, self.cfg.align
         surface = None
-        if cfg.align_surface:
+        if a.surface:
             idx = np.zeros(len(boxes), np.int64) if labels is None else np.asarray(labels, np.int64)
             surface = surface_fractions([cfg.classes[k] for k in idx])
-        return align_depth(boxes, inp.images[0], inp.images[1], inp.P2, inp.P3, inp.image_size, cfg.align_range,
-                           cfg.align_range_frac, cfg.align_steps, yaws=cfg.align_yaws, yaw_gain=cfg.align_yaw_gain,
-                           occlusion=cfg.align_occlusion, surface=surface)
+        return align_depth(boxes, inp.images[0], inp.images[1], inp.P2, inp.P3, inp.image_size, a.range,
+                           a.range_frac, a.steps, yaws=a.yaws, yaw_gain=a.yaw_gain, surface=surface)
 
     @torch.no_grad()
     def detect(self, frames: list) -> list:
@@ -562,18 +495,6 @@ class TLNet(nn.Module):
             pool5, feat, obj_logits = self.features(frames)
         rpn_maps, ref_maps = self.rpn_map(feat).split(self.views), feat.float().contiguous().split(self.views)
         return [self._frame_detections(inp, obj_logits[i], rpn_maps[i], ref_maps[i]) for i, inp in enumerate(frames)]
-
-    def refine_again(self, refined: tuple, ref_map: torch.Tensor, inp: FrameInput) -> tuple:
-        """``refine_iterate``: the refinement head on its own (C * K) boxes ``refined`` (from
-        :func:`refined_boxes`), each scored by the second pass for its own class (and, for
-        "box", moved by that pass's deltas); then :func:`select`."""
-        boxes, _, labels = refined
-        cls, box, ori = self.run_refine(*self.refine_features(ref_map, boxes, inp))
-        scores = torch.softmax(cls, 1).cpu().numpy().astype(np.float64)[np.arange(len(labels)), 1 + labels]
-        if self.cfg.refine_iterate == "box":
-            deltas = torch.cat([class_rows(box, labels, 6), class_rows(ori, labels, 2)], 1).double().cpu().numpy()
-            boxes = decode_refine(boxes, deltas, self.cfg.orientation)
-        return select(boxes, scores, labels, self.cfg)
 
     def _frame_detections(self, inp: FrameInput, obj_logits, rpn_map, ref_map) -> dict:
         cfg = self.cfg
@@ -598,22 +519,17 @@ class TLNet(nn.Module):
         with self._part("refinement head + decoding + NMS"):
             cls, box, ori = self.run_refine(x, geo)
             refined = refined_boxes(props, cls, box, ori, cfg)
-            if cfg.refine_iterate == "off":
-                boxes, scores, labels = select(*refined, cfg)
-        if cfg.refine_iterate != "off":
-            # every class's box of every proposal is cropped again (C * K RoIs)
-            with self._part("second refinement pass + decoding + NMS"):
-                boxes, scores, labels = self.refine_again(refined, ref_map, inp)
+            boxes, scores, labels = select(*refined, cfg)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):
                 aligned = self.align(boxes, inp, labels)
                 boxes = aligned.boxes
-                if cfg.align_rescore:
+                if cfg.align.rescore:
                     # the geometric mean of score and contrast: ranked as their product, but on a
                     # score's scale (the product of two fractions would fall below any drawing
                     # threshold); order kept among boxes without a usable curve (contrast 0)
                     scores = np.sqrt(scores * np.maximum(aligned.contrast, 1e-3))
-                order, kept = after_alignment(boxes, scores, labels, cfg.align_nms_iou, cfg.align_vote_iou)
+                order, kept = after_alignment(boxes, scores, labels, cfg.align.nms_iou, cfg.align.vote_iou)
                 boxes, scores, labels = kept, scores[order], labels[order]
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),
                 "proposals": props, "refined_boxes": refined[0], "refined_labels": refined[2]}

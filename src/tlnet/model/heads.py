@@ -17,16 +17,15 @@ def _mlp(cin, width, layers, dropout):
 
 
 class RPNHead(nn.Module):
-    """Objectness (2 logits) and anchor offsets (dC, dS: 6 values) from a fused RoI, once
-    per anchor class with ``outputs`` > 1 (blocks of 2 and 6 values, class after class).
+    """Objectness (2 logits) and anchor offsets (dC, dS: 6 values) from a fused RoI.
 
     Separate two-layer branches for classification and regression, as the official code.
     """
 
-    def __init__(self, in_features: int, width: int = 256, dropout: float = 0.5, outputs: int = 1):
+    def __init__(self, in_features: int, width: int = 256, dropout: float = 0.5):
         super().__init__()
-        self.cls = nn.Sequential(_mlp(in_features, width, 2, dropout), nn.Linear(width, 2 * outputs))
-        self.reg = nn.Sequential(_mlp(in_features, width, 2, dropout), nn.Linear(width, 6 * outputs))
+        self.cls = nn.Sequential(_mlp(in_features, width, 2, dropout), nn.Linear(width, 2))
+        self.reg = nn.Sequential(_mlp(in_features, width, 2, dropout), nn.Linear(width, 6))
         _init(self)
 
     def forward(self, x):

@@ -18,19 +18,15 @@ SMOOTH_L1_BETA = 0.1
 LOSS_NAMES = ("objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori")
 
 
-def balanced_ce(logits: torch.Tensor, labels: torch.Tensor, per_class: bool = False) -> torch.Tensor:
+def balanced_ce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     """Cross-entropy averaged over positives (labels > 0) and over negatives (0) separately,
-    then summed (the official code's loss): a batch with few positives still learns them.
-    ``per_class``: the positives' term is the mean over the classes present of each class's
-    mean, so that a rare class weighs as much as a common one in the batches that hold it."""
+    then summed (the official code's loss): a batch with few positives still learns them."""
     ce = F.cross_entropy(logits, labels, reduction="none")
     pos = labels > 0
     loss = ce[~pos].mean() if (~pos).any() else ce.sum() * 0
     if not pos.any():
         return loss
-    if not per_class:
-        return loss + ce[pos].mean()
-    return loss + torch.stack([ce[labels == k].mean() for k in torch.unique(labels[pos]).tolist()]).mean()
+    return loss + ce[pos].mean()
 
 
 def smooth_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -99,8 +99,8 @@ def refined_boxes(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: 
 
 def select(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, cfg: ModelConfig) -> tuple:
     """The detections among scored (N, 7) boxes of classes ``labels``: per class BEV NMS at
-    ``final_nms_iou``, top ``final_topk``, ``score_threshold`` and, where
-    ``final_vote_iou`` > 0, box voting (:func:`vote`); then all classes ordered by score."""
+    ``final_nms_iou``, top ``final_topk`` and ``score_threshold``; then all classes ordered by
+    score."""
     out_boxes, out_scores, out_labels = [], [], []
     for k in np.unique(labels):
         rows = np.flatnonzero(labels == k)
@@ -108,10 +108,7 @@ def select(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, cfg: Model
         keep = nms_topk(torch.from_numpy(bev_extents(to_axis_aligned(b))).float(), torch.from_numpy(s).float(),
                         cfg.final_nms_iou, cfg.final_topk).numpy()
         keep = keep[s[keep].astype(np.float32) >= cfg.score_threshold]  # as the float32 scores always were
-        kept = b[keep]
-        if cfg.final_vote_iou > 0 and len(keep):
-            kept = vote(kept, b, s, cfg.final_vote_iou, cfg.score_threshold)
-        out_boxes.append(kept)
+        out_boxes.append(b[keep])
         out_scores.append(s[keep])
         out_labels.append(np.full(len(keep), k, np.int64))
     if not out_boxes:

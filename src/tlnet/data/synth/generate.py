@@ -316,6 +316,29 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     Raises:
         TLNetError: bad arguments, or a non-empty ``out`` without ``force``.
     """
+    workers = _check_arguments(frames, val_fraction, width, height, workers, road_grade, baseline, plane_error,
+                               plane_tilt_error)
+    counts = check_counts(counts)
+    out = Path(out)
+    _prepare_out(out, force)
+    frames = int(frames)
+    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline),
+             float(plane_error), float(plane_tilt_error), counts) for i in range(frames)]
+    start = time.perf_counter()
+    per_frame = _render_frames(jobs, workers, progress)
+    seconds = time.perf_counter() - start
+    ids, n_train = _write_splits(out, frames, val_fraction)
+    stats = _write_stats(out, per_frame, width, height, int(seed), n_train, road_grade, baseline, plane_error,
+                         plane_tilt_error, counts)
+    if contact_sheet:
+        make_contact_sheet(out, [ids[i] for i in _busy_frames(per_frame)], out / "contact_sheet.png")
+    return dict(stats, seconds=round(seconds, 3), frames_per_second=round(frames / max(seconds, 1e-9), 3))
+
+
+def _check_arguments(frames, val_fraction, width, height, workers, road_grade, baseline, plane_error,
+                     plane_tilt_error) -> int:
+    """Refuse bad arguments of :func:`generate_dataset` (a :class:`TLNetError` naming the
+    option); returns the number of worker processes (``os.cpu_count()`` for None)."""
     if int(frames) < 1:
         raise TLNetError(f"--frames must be at least 1, got {frames}")
     if not 0.0 <= float(val_fraction) <= 1.0:
@@ -333,14 +356,14 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         raise TLNetError(f"--plane-error must be in [0, 0.5] metres, got {plane_error}")
     if not 0.0 <= float(plane_tilt_error) <= 5.0:
         raise TLNetError(f"--plane-tilt-error must be in [0, 5] degrees, got {plane_tilt_error}")
-    counts = check_counts(counts)
-    out = Path(out)
-    _prepare_out(out, force)
-    frames = int(frames)
-    jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline),
-             float(plane_error), float(plane_tilt_error), counts) for i in range(frames)]
+    return workers
+
+
+def _render_frames(jobs: list, workers: int, progress: bool) -> list:
+    """Render and write the frames of ``jobs`` (see :func:`_work`), in this process or a
+    pool; returns each frame's label summary, in frame order whatever order they finish in."""
+    frames = len(jobs)
     per_frame: list = [None] * frames
-    start = time.perf_counter()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -364,26 +387,40 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     finally:
         if bar is not None:
             bar.close()
-    seconds = time.perf_counter() - start
+    return per_frame
+
+
+def _write_splits(out: Path, frames: int, val_fraction: float) -> tuple:
+    """Write ImageSets/{train,val,trainval}.txt (val = the last ``round(frames *
+    val_fraction)`` frames); returns (all frame ids, number of training frames)."""
     n_val = int(round(frames * float(val_fraction)))
     n_train = frames - n_val
     ids = [f"{i:06d}" for i in range(frames)]
     atomic_write_text(out / "ImageSets" / "train.txt", "".join(i + "\n" for i in ids[:n_train]))
     atomic_write_text(out / "ImageSets" / "val.txt", "".join(i + "\n" for i in ids[n_train:]))
     atomic_write_text(out / "ImageSets" / "trainval.txt", "".join(i + "\n" for i in ids))
-    stats = summarise(per_frame, width, height, int(seed), n_train)
+    return ids, n_train
+
+
+def _write_stats(out: Path, per_frame: list, width, height, seed: int, n_train: int, road_grade, baseline,
+                 plane_error, plane_tilt_error, counts) -> dict:
+    """Write stats.json: :func:`summarise` plus the generator's settings; returns it."""
+    stats = summarise(per_frame, width, height, seed, n_train)
     stats["road_grade"] = float(road_grade)
     stats["baseline"] = round(float(baseline), 5)
     stats["plane_error"] = float(plane_error)
     stats["plane_tilt_error"] = float(plane_tilt_error)
     stats["count_mean"] = {**COUNT_MEAN, **(counts or {})}
     atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
-    if contact_sheet:
-        # show busy frames: the first four with at least two labelled cars
-        busy = [i for i, lab in enumerate(per_frame) if sum(t == "Car" for t, *_ in lab) >= 2][:4]
-        busy += [i for i in range(frames) if i not in busy][: 4 - len(busy)]
-        make_contact_sheet(out, [ids[i] for i in sorted(busy)], out / "contact_sheet.png")
-    return dict(stats, seconds=round(seconds, 3), frames_per_second=round(frames / max(seconds, 1e-9), 3))
+    return stats
+
+
+def _busy_frames(per_frame: list) -> list:
+    """Sorted indices of the (up to) four frames for the contact sheet."""
+    # show busy frames: the first four with at least two labelled cars
+    busy = [i for i, lab in enumerate(per_frame) if sum(t == "Car" for t, *_ in lab) >= 2][:4]
+    busy += [i for i in range(len(per_frame)) if i not in busy][: 4 - len(busy)]
+    return sorted(busy)
 
 
 _CLASS_COLOURS = {"Car": (0, 255, 0), "Van": (0, 200, 255), "Pedestrian": (255, 60, 60),

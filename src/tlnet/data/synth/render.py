@@ -151,6 +151,11 @@ def _plane_hit(plane, C, dx, dy, dz):
     return nd, t
 
 
+def _py_floats(values) -> tuple:
+    """The values as python floats: in arithmetic with float32 arrays they keep the arrays float32."""
+    return tuple(float(v) for v in values)
+
+
 def _render_background(scene: Scene, C, d, height, width):
     """Nearest background surface per pixel.
 
@@ -159,28 +164,57 @@ def _render_background(scene: Scene, C, d, height, width):
     road, the backdrop only where nothing nearer was hit), which keeps the work per
     surface proportional to what it shows.
 
+    Args:
+        C: (3,) optical centre of the camera.
+        d: (3, H, W) float32 pixel ray directions (``_rays``).
+
     Returns:
         colour (H*W, 3) float32 (lit), depth (H*W,) float32 ray parameter t (= z),
         and ground hit (gx, gz) (H*W,) arrays (NaN off the ground) for shadows.
     """
     bg = scene.background
-    off = [float(v) for v in bg.tex_offset]
-    a, b, c, dp = (float(v) for v in scene.plane)
-    cx_, cy_, cz_ = (float(v) for v in C)  # python floats keep float32 arrays float32
     dx, dy, dz = (arr.ravel() for arr in d)
     n_pix = dx.size
+    nd, t = _road_hit(scene, C, dx, dy, dz)
+    # which surface each pixel sees: -1 sky, 0 ground, k = 1.. facade k, far_k the backdrop
+    which = np.zeros(n_pix, dtype=np.int8)
+    which[~np.isfinite(t)] = -1
+    _hit_walls(scene, C, dx, dy, dz, t, which)
+    far_k = len(bg.walls) + 1
+    _hit_backdrop(scene, C, dx, dy, dz, t, which, far_k)
+    colour = np.empty((n_pix, 3), dtype=np.float32)
+    gx = np.full(n_pix, np.nan, dtype=np.float32)
+    gz = np.full(n_pix, np.nan, dtype=np.float32)
+    _shade_sky(bg, dx, dy, dz, which, colour)
+    _shade_ground(scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz)
+    _shade_walls(scene, C, dy, dz, t, which, colour)
+    _shade_backdrop(scene, C, dx, dy, t, which, far_k, colour)
+    return colour, t, gx, gz
+
+
+def _road_hit(scene: Scene, C, dx, dy, dz):
+    """(n . d, ray parameter t) (P,) float32 of each pixel ray (dx, dy, dz) (P,) to the
+    road, t = inf where the ray does not meet it."""
     nd, t = _plane_hit(scene.plane, C, dx, dy, dz)
     if np.isfinite(scene.road_break) and scene.road_grade != 0.0:
         # a bent road: the near plane's hit counts up to the break, the far plane's beyond
         # it (the camera is before the break, so the first crossing is the one seen)
+        cz_ = float(C[2])
         nd2, t2 = _plane_hit(scene.far_plane, C, dx, dy, dz)
         zb = np.float32(scene.road_break)
         beyond = ~(cz_ + t * dz <= zb)  # also where the near plane is never hit
         far_ok = beyond & (cz_ + t2 * dz > zb)
         t = np.where(beyond, np.where(far_ok, t2, np.float32(np.inf)), t).astype(np.float32)
         nd = np.where(beyond, nd2, nd).astype(np.float32)  # texel footprint below
-    which = np.zeros(n_pix, dtype=np.int8)
-    which[~np.isfinite(t)] = -1
+    return nd, t
+
+
+def _hit_walls(scene: Scene, C, dx, dy, dz, t, which) -> None:
+    """Let each facade take the pixels whose ray meets it before their hit so far: updates
+    ``t`` (P,) float32 and ``which`` (P,) int8 (facade k = 1, 2, ...) in place."""
+    bg = scene.background
+    a, b, c, dp = _py_floats(scene.plane)
+    cx_, cy_, cz_ = _py_floats(C)
     for k, wall in enumerate(bg.walls, start=1):
         xw = float(wall["x"])
         side = dx < 0 if xw < cx_ else dx > 0
@@ -195,7 +229,14 @@ def _render_background(scene: Scene, C, d, height, width):
         cand = cand[ok]
         t[cand] = tw[ok]
         which[cand] = k
-    far_k = len(bg.walls) + 1
+
+
+def _hit_backdrop(scene: Scene, C, dx, dy, dz, t, which, far_k: int) -> None:
+    """Let the backdrop (hills, tree line at ``far_z``) take the pixels where it is nearer
+    than their hit so far and below its skyline: updates ``t`` and ``which`` (P,) in place."""
+    bg = scene.background
+    a, b, c, dp = _py_floats(scene.plane)
+    cx_, cy_, cz_ = _py_floats(C)
     t_far = np.float32(bg.far_z - cz_)  # d_z = 1 for every pixel of KITTI-like cameras
     cand = np.nonzero(t > t_far / dz)[0]
     tf = t_far / dz[cand]
@@ -206,32 +247,53 @@ def _render_background(scene: Scene, C, d, height, width):
     cand = cand[ok]
     t[cand] = tf[ok]
     which[cand] = far_k
-    colour = np.empty((n_pix, 3), dtype=np.float32)
-    gx = np.full(n_pix, np.nan, dtype=np.float32)
-    gz = np.full(n_pix, np.nan, dtype=np.float32)
 
-    # sky: gradient by elevation, clouds by direction (no parallax: at infinity)
+
+def _shade_sky(bg, dx, dy, dz, which, colour) -> None:
+    """Fill ``colour`` (P, 3) where ``which`` (P,) is -1: gradient by elevation, clouds
+    by direction (no parallax: the sky is at infinity)."""
     m = np.nonzero(which == -1)[0]
-    if len(m):
-        elev = np.clip(-dy[m] / np.sqrt(dx[m] ** 2 + dy[m] ** 2 + dz[m] ** 2), 0.0, 1.0)
-        k = np.clip(elev * 2.5, 0.0, 1.0)[:, None]
-        sky = bg.sky_horizon.astype(np.float32) * (1 - k) + bg.sky_zenith.astype(np.float32) * k
-        cl = sample(textures()["smooth"], dx[m] / dz[m] * 60.0 + off[3], dy[m] / dz[m] * 120.0)
-        cl = np.clip(cl * 1.5, 0.0, 1.0)[:, None] * np.float32(bg.clouds)
-        colour[m] = sky * (1 - cl) + 0.95 * cl
-    # ground
+    if not len(m):
+        return
+    off = _py_floats(bg.tex_offset)
+    elev = np.clip(-dy[m] / np.sqrt(dx[m] ** 2 + dy[m] ** 2 + dz[m] ** 2), 0.0, 1.0)
+    k = np.clip(elev * 2.5, 0.0, 1.0)[:, None]
+    sky = bg.sky_horizon.astype(np.float32) * (1 - k) + bg.sky_zenith.astype(np.float32) * k
+    cl = sample(textures()["smooth"], dx[m] / dz[m] * 60.0 + off[3], dy[m] / dz[m] * 120.0)
+    cl = np.clip(cl * 1.5, 0.0, 1.0)[:, None] * np.float32(bg.clouds)
+    colour[m] = sky * (1 - cl) + 0.95 * cl
+
+
+def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz) -> None:
+    """Fill ``colour`` (P, 3) and the ground hit ``gx``, ``gz`` (P,) where ``which`` is 0.
+
+    Args:
+        d: (3, H, W) ray grid (its spacing gives the focal length).
+        t, nd: (P,) ray parameter and n . d of the road hit (``_road_hit``).
+    """
     m = np.nonzero(which == 0)[0]
-    if len(m):
-        tm = t[m]
-        gx[m] = cx_ + tm * dx[m]
-        gz[m] = cz_ + tm * dz[m]
-        dn2 = dx[m] ** 2 + dy[m] ** 2 + dz[m] ** 2
-        # texel footprint of a pixel on the road (grazing rays cover more) -> mip level
-        foot = tm * dn2 * np.float32(20.0 / d_f(scene, d)) / np.abs(nd[m])
-        lod = np.clip(np.log2(np.maximum(foot, 1.0)), 0, MIP_LEVELS - 1).astype(np.int64)
-        alb = _ground_albedo(gx[m], gz[m], lod, bg)
-        light = np.float32(_lambert(np.array([[a, b, c]]), bg)[0])
-        colour[m] = alb * light
+    if not len(m):
+        return
+    bg = scene.background
+    a, b, c, _ = _py_floats(scene.plane)
+    cx_, _, cz_ = _py_floats(C)
+    tm = t[m]
+    gx[m] = cx_ + tm * dx[m]
+    gz[m] = cz_ + tm * dz[m]
+    dn2 = dx[m] ** 2 + dy[m] ** 2 + dz[m] ** 2
+    # texel footprint of a pixel on the road (grazing rays cover more) -> mip level
+    foot = tm * dn2 * np.float32(20.0 / d_f(scene, d)) / np.abs(nd[m])
+    lod = np.clip(np.log2(np.maximum(foot, 1.0)), 0, MIP_LEVELS - 1).astype(np.int64)
+    alb = _ground_albedo(gx[m], gz[m], lod, bg)
+    light = np.float32(_lambert(np.array([[a, b, c]]), bg)[0])
+    colour[m] = alb * light
+
+
+def _shade_walls(scene: Scene, C, dy, dz, t, which, colour) -> None:
+    """Fill ``colour`` (P, 3) where ``which`` (P,) names a facade (1, 2, ...)."""
+    bg = scene.background
+    a, b, c, dp = _py_floats(scene.plane)
+    _, cy_, cz_ = _py_floats(C)
     for k, wall in enumerate(bg.walls, start=1):
         m = np.nonzero(which == k)[0]
         if not len(m):
@@ -243,18 +305,26 @@ def _render_background(scene: Scene, C, d, height, width):
         alb = _wall_albedo(wall, y_h, zw, bg)
         light = np.float32(_lambert(np.array([[-float(wall["side"]), 0.0, 0.0]]), bg)[0])
         colour[m] = alb * light
+
+
+def _shade_backdrop(scene: Scene, C, dx, dy, t, which, far_k: int, colour) -> None:
+    """Fill ``colour`` (P, 3) where ``which`` (P,) is the backdrop's ``far_k``."""
     m = np.nonzero(which == far_k)[0]
-    if len(m):
-        tm = t[m]
-        xf, yf = cx_ + tm * dx[m], cy_ + tm * dy[m]
-        g = sample(textures()["mid"], xf * 1.2 + off[2], yf * 1.2 + off[3])
-        hgt = a * xf + b * yf + c * bg.far_z + dp
-        fade = np.clip(hgt / (bg.far_height + bg.far_amp), 0.0, 1.0)[:, None]
-        alb = bg.far_colour.astype(np.float32) * (1.0 + 0.35 * g)[:, None] * (0.7 + 0.3 * fade)
-        # haze: far things take the horizon colour
-        lit = np.float32(0.55 * _lambert(np.array([[0.0, 0.0, -1.0]]), bg)[0])
-        colour[m] = alb * lit + (0.45 * bg.sky_horizon).astype(np.float32)
-    return colour, t, gx, gz
+    if not len(m):
+        return
+    bg = scene.background
+    off = _py_floats(bg.tex_offset)
+    a, b, c, dp = _py_floats(scene.plane)
+    cx_, cy_, _ = _py_floats(C)
+    tm = t[m]
+    xf, yf = cx_ + tm * dx[m], cy_ + tm * dy[m]
+    g = sample(textures()["mid"], xf * 1.2 + off[2], yf * 1.2 + off[3])
+    hgt = a * xf + b * yf + c * bg.far_z + dp
+    fade = np.clip(hgt / (bg.far_height + bg.far_amp), 0.0, 1.0)[:, None]
+    alb = bg.far_colour.astype(np.float32) * (1.0 + 0.35 * g)[:, None] * (0.7 + 0.3 * fade)
+    # haze: far things take the horizon colour
+    lit = np.float32(0.55 * _lambert(np.array([[0.0, 0.0, -1.0]]), bg)[0])
+    colour[m] = alb * lit + (0.45 * bg.sky_horizon).astype(np.float32)
 
 
 def _skyline(bg, x):

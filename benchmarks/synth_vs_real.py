@@ -1,0 +1,174 @@
+"""Synthetic data against real KITTI: how far KITTI's ground planes are from its boxes (the
+error ``tlnet synth`` imitates), and a contact sheet of each class's objects.
+
+Usage:
+    python benchmarks/synth_vs_real.py planes [--root ../shared/data/kitti_samples/training]
+        [--fit-break 8,35]
+    python benchmarks/synth_vs_real.py crops --data data/kl2k --split val --out runs/class_crops.png \\
+        [--classes Car,Pedestrian,Cyclist] [--per-class 12] [--min-height 40] [--row-height 96]
+
+``planes``: for every frame with a ``planes/`` file, each labelled object's bottom centre
+(the label's x, y, z) is measured against the plane: its signed height above it (positive:
+the box stands above the plane). KITTI's planes are fitted to the road near the car, and its
+boxes stand on the real road, so these heights are the error of a plane file as a monocular
+model meets it. Prints a table of the frames (objects, plane d, median height), the heights
+per depth bin, and a fit of the two numbers ``tlnet synth`` draws from (``--plane-error``,
+``--road-grade``): a height error of the plane (the spread within 30 m) and the std of a grade
+change beyond a break uniform in ``--fit-break`` metres (the growth of the spread beyond it).
+
+``crops``: what the synthetic pedestrians and cyclists (or real KITTI's) look like to the
+detector. Each row of the sheet written to ``--out`` is one class: the first
+``--per-class`` objects of the split whose 2D box is at least ``--min-height`` pixels tall
+and not occluded, scaled to a common row height, with their 3D size and depth underneath.
+Prints each class's count and mean size (``Car: N objects in F frames; mean (h, w, l) ...``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from tlnet.atomic import atomic_path
+from tlnet.data.kitti import read_labels, read_plane
+from tlnet.geometry.plane import height_above_plane
+
+import common  # benchmarks/ is on sys.path when run as a script
+
+BINS = ((0, 10), (10, 20), (20, 30), (30, 50), (50, 80))
+
+
+def heights(root: Path) -> tuple:
+    """(depths (N,), heights above the plane (N,), per-frame rows) of every labelled object."""
+    z, h, frames = [], [], []
+    for path in sorted((root / "planes").glob("*.txt")):
+        fid = path.stem
+        labels = read_labels(root / "label_2" / f"{fid}.txt")
+        boxes = labels.boxes[np.array([t != "DontCare" for t in labels.types], dtype=bool)]
+        if not len(boxes):
+            continue
+        plane = read_plane(path)
+        hh = height_above_plane(plane, boxes[:, :3])
+        z.append(boxes[:, 2])
+        h.append(hh)
+        frames.append((fid, len(boxes), float(plane[3]), float(np.median(hh))))
+    if not z:
+        raise SystemExit(f"no labelled frame with a planes file under {root}")
+    return np.concatenate(z), np.concatenate(h), frames
+
+
+def beyond_break_sq(z: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """E[max(z - b, 0)^2] for a break b uniform in [lo, hi]."""
+    b = np.linspace(lo, hi, 2001)
+    return (np.maximum(z[:, None] - b[None], 0.0) ** 2).mean(axis=1)
+
+
+def fit_plane_error(z: np.ndarray, h: np.ndarray, lo: float, hi: float) -> tuple:
+    """(sigma_h, g): the fit of the variance model var(z) = sigma_h^2 + g^2 E[(z - b)+^2] to
+    heights ``h`` above the plane at depths ``z``, b a break uniform in [lo, hi]: sigma_h from
+    the objects within 30 m, g from the rest by least squares on the squared deviations."""
+    dev2 = (h - h.mean()) ** 2
+    near = z < 30
+    sigma_h = float(np.sqrt(dev2[near].mean()))
+    e = beyond_break_sq(z[~near], lo, hi)
+    g2 = max(float(((dev2[~near] - sigma_h ** 2) * e).sum() / (e * e).sum()), 0.0) if (~near).any() else 0.0
+    return sigma_h, float(np.sqrt(g2))
+
+
+def plane_report(args) -> None:
+    """The ``planes`` subcommand (module docstring)."""
+    root = Path(args.root)
+    if not (root / "planes").is_dir():
+        raise SystemExit(f"{root}/planes: no such folder (point --root at a KITTI training folder)")
+    z, h, frames = heights(root)
+    print(f"{len(frames)} frames, {len(h)} labelled objects")
+    print("| frame | objects | plane d (m) | median height (m) |\n|---|---|---|---|")
+    for fid, n, d, med in frames:
+        print(f"| {fid} | {n} | {d:.3f} | {med:+.3f} |")
+    print(f"\nall: mean {h.mean():+.3f} m, std {h.std():.3f} m, median |h| {np.median(np.abs(h)):.3f} m")
+    print("| depth (m) | objects | mean (m) | std (m) |\n|---|---|---|---|")
+    for lo, hi in BINS:
+        m = (z >= lo) & (z < hi)
+        if m.sum() >= 2:
+            print(f"| {lo}-{hi} | {m.sum()} | {h[m].mean():+.3f} | {h[m].std():.3f} |")
+    lo, hi = args.fit_break
+    sigma_h, g = fit_plane_error(z, h, lo, hi)
+    print(f"\nfit: plane height error {sigma_h:.3f} m (std, objects within 30 m); "
+          f"grade change beyond a break in {lo:g}-{hi:g} m: std {g:.4f} (rise per metre)")
+
+
+def contact_sheet(args) -> None:
+    """The ``crops`` subcommand (module docstring)."""
+    root = Path(args.data)
+    ids = (root / "ImageSets" / f"{args.split}.txt").read_text().split()
+    classes = args.classes
+    crops = {c: [] for c in classes}
+    sizes = {c: [] for c in classes}
+    for fid in ids:
+        labels = read_labels(root / "training" / "label_2" / f"{fid}.txt")
+        image = None
+        for t, b2, b3, occ in zip(labels.types, labels.box2d, labels.boxes, labels.occluded):
+            if t not in crops:
+                continue
+            sizes[t].append(b3[3:6])
+            if len(crops[t]) >= args.per_class or b2[3] - b2[1] < args.min_height or occ > 0:
+                continue
+            if image is None:
+                image = Image.open(root / "training" / "image_2" / f"{fid}.png").convert("RGB")
+            pad = 0.1 * (b2[3] - b2[1])
+            box = (max(0, b2[0] - pad), max(0, b2[1] - pad), min(image.width, b2[2] + pad),
+                   min(image.height, b2[3] + pad))
+            crop = image.crop(tuple(int(round(v)) for v in box))
+            crop = crop.resize((max(1, round(crop.width * args.row_height / crop.height)), args.row_height))
+            crops[t].append((crop, f"{b3[3]:.2f} {b3[4]:.2f} {b3[5]:.2f} m, z {b3[2]:.0f}"))
+    label_h = 14
+    width = max(sum(c.width + 4 for c, _ in row) for row in crops.values()) + 110
+    sheet = Image.new("RGB", (width, len(classes) * (args.row_height + label_h + 8)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for r, cls in enumerate(classes):
+        y = r * (args.row_height + label_h + 8)
+        draw.text((4, y + args.row_height // 2), cls, fill=(0, 0, 0))
+        x = 110
+        for crop, text in crops[cls]:
+            sheet.paste(crop, (x, y))
+            draw.text((x, y + args.row_height + 1), text[: max(1, crop.width // 6)], fill=(60, 60, 60))
+            x += crop.width + 4
+    with atomic_path(args.out) as tmp:
+        sheet.save(tmp, format="PNG")
+    for cls in classes:
+        s = np.array(sizes[cls]) if sizes[cls] else np.zeros((0, 3))
+        mean = s.mean(axis=0) if len(s) else [float("nan")] * 3
+        print(f"{cls}: {len(s)} objects in {len(ids)} frames; mean (h, w, l) {mean[0]:.2f} {mean[1]:.2f} {mean[2]:.2f} m")
+    print(f"wrote {args.out}")
+
+
+def parse_args(argv=None):
+    ap = common.parser(__doc__)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="{planes,crops}")
+    p = sub.add_parser("planes", help="heights of KITTI's boxes above its ground planes",
+                       formatter_class=ap.formatter_class)
+    p.add_argument("--root", default="../shared/data/kitti_samples/training", help="a KITTI training folder")
+    p.add_argument("--fit-break", type=common.comma_list(float), default=[8.0, 35.0],
+                   help="range of the break depth (synth's ROAD_BREAK_RANGE; default 8,35)")
+    c = sub.add_parser("crops", help="a contact sheet of each class's objects", formatter_class=ap.formatter_class)
+    common.add_data(c)
+    common.add_split(c, "val")
+    c.add_argument("--out", required=True, help="the PNG written")
+    common.add_classes(c, "Car,Pedestrian,Cyclist")
+    c.add_argument("--per-class", type=int, default=12)
+    c.add_argument("--min-height", type=float, default=40.0)
+    c.add_argument("--row-height", type=int, default=96)
+    args = ap.parse_args(argv)
+    if args.command == "planes" and len(args.fit_break) != 2:
+        p.error("--fit-break: two depths, e.g. 8,35")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    {"planes": plane_report, "crops": contact_sheet}[args.command](args)
+
+
+if __name__ == "__main__":
+    main()
