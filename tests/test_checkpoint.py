@@ -337,3 +337,52 @@ def test_inference_and_checkpoints_do_not_import_training():
     probe = "import sys, tlnet.inference, tlnet.checkpoint; print('tlnet.training' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
+
+
+# ------------------------------------------------------------------ --init: a run started from another's weights
+
+def test_init_copies_every_tensor_of_matching_name_and_shape(scene, tmp_path):
+    from tlnet.checkpoint import init_weights
+
+    mono_run = tmp_path / "mono"
+    train(make_config("tiny", ["train.stage_iters=1,1,1,1"], mode="mono"), scene, "train", mono_run, progress=False)
+    state = load_checkpoint_file(mono_run / "final.pt")
+    # reweighting has no parameters: a mono model fills every tensor of TLNet
+    torch.manual_seed(1)
+    stereo = TLNet(make_config("tiny", mode="stereo").model)
+    took = init_weights(stereo, state, mono_run / "final.pt")
+    assert took["copied"] == took["of"] == len(stereo.state_dict()) and took["from"].endswith("mono")
+    for k, v in stereo.state_dict().items():
+        assert torch.equal(v, state["model"][k]), k
+    # concatenation doubles the heads' first inputs: those keep their own initialisation
+    torch.manual_seed(1)
+    concat = TLNet(make_config("tiny", ["model.fusion_rpn=concat", "model.fusion_refine=concat"], mode="stereo").model)
+    before = {k: v.clone() for k, v in concat.state_dict().items()}
+    took = init_weights(concat, state, mono_run / "final.pt")
+    differ = {k for k, v in concat.state_dict().items() if tuple(v.shape) != tuple(state["model"][k].shape)}
+    assert differ == {"rpn.cls.0.0.weight", "rpn.reg.0.0.weight", "refine.trunk.0.weight"}
+    assert took["copied"] == took["of"] - len(differ)
+    for k, v in concat.state_dict().items():
+        assert torch.equal(v, before[k] if k in differ else state["model"][k]), k
+    # a file of another network fits nothing: one line naming it
+    with pytest.raises(TLNetError) as err:
+        init_weights(concat, {"model": {"fc.weight": torch.zeros(3)}, "config": state["config"]}, tmp_path / "x.pt")
+    assert "x.pt" in one_line(err) and "--init: no tensor of this checkpoint" in str(err.value)
+
+
+def test_a_run_started_with_init_records_it_and_cannot_resume_with_it(scene, tmp_path, run):
+    import json
+
+    out = tmp_path / "warm"
+    rc = cli_main(["train", "--data", str(scene), "--preset", "tiny", "--mode", "stereo", "--out", str(out),
+                   "--init", str(run / "final.pt"), "--set", "train.stage_iters=1,1,0,0", "--no-progress"])
+    assert rc == 0
+    entry = json.loads((out / "provenance.json").read_text())["runs"][0]
+    assert entry["init"]["checkpoint"] == str(run / "final.pt") and entry["init"]["copied"] == entry["init"]["of"]
+    with pytest.raises(TLNetError, match="--init starts a new run"):
+        train(make_config("tiny", mode="stereo"), scene, "train", out, resume=True, init=run / "final.pt",
+              progress=False)
+    # a missing file is one line before any work (exit 2)
+    assert cli_main(["train", "--data", str(scene), "--preset", "tiny", "--out", str(tmp_path / "none"),
+                     "--init", str(tmp_path / "missing.pt"), "--no-progress"]) == 2
+    assert not (tmp_path / "none").exists()

@@ -307,6 +307,25 @@ def build_model(state: dict, path, cfg: Config | None = None):
     return model
 
 
+def init_weights(model, state: dict, path) -> dict:
+    """Start ``model`` from another checkpoint's weights: every tensor whose name and shape
+    match is copied in, the others keep the model's own initialisation (a mono checkpoint
+    fills all of a reweighting or add TLNet's tensors: its fusion has no parameters).
+    Returns what was taken, for the run's provenance: {"checkpoint", "copied", "of", "from"}.
+    A file that fits no tensor of the model is refused (one line): it is another network."""
+    weights = compatible_state(model, state.get("model") or {})
+    own = model.state_dict()
+    fits = {k: v for k, v in weights.items()
+            if k in own and isinstance(v, torch.Tensor) and tuple(v.shape) == tuple(own[k].shape)}
+    if not fits:
+        raise TLNetError(f"--init: no tensor of this checkpoint ({describe(state)}) fits the model being trained "
+                         "(no name and shape in common)", path)
+    with torch.no_grad():
+        for k, v in fits.items():
+            own[k].copy_(v.to(own[k].dtype))
+    return {"checkpoint": str(path), "copied": len(fits), "of": len(own), "from": describe(state)}
+
+
 def check_resumable(state: dict, path) -> None:
     """Refuse (one line) a checkpoint that lacks the optimizer and RNG state --resume needs."""
     missing = [k for k in RESUME_KEYS if k not in state]
@@ -319,4 +338,4 @@ def check_resumable(state: dict, path) -> None:
 
 
 __all__ = ["FORMAT", "resolve_device", "save_checkpoint", "load_checkpoint_file", "checkpoint_config",
-           "load_weights", "build_model", "compatible_state", "check_resumable", "describe"]
+           "load_weights", "init_weights", "build_model", "compatible_state", "check_resumable", "describe"]

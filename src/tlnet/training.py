@@ -41,7 +41,8 @@ import torch
 from .atomic import atomic_write_text
 from . import distributed, provenance
 from .checkpoint import (
-    check_resumable, checkpoint_config, load_checkpoint_file, load_weights, resolve_device, save_checkpoint,
+    check_resumable, checkpoint_config, init_weights, load_checkpoint_file, load_weights, resolve_device,
+    save_checkpoint,
 )
 from .config import Config, apply_override, validate
 from .data.dataset import KittiDataset
@@ -214,8 +215,12 @@ def _drop_rows_after(path: Path, iteration: int) -> None:
 
 
 def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val_split: str | None = None,
-          progress: bool = True, max_iterations: int | None = None, resume_overrides=()) -> dict:
+          progress: bool = True, max_iterations: int | None = None, resume_overrides=(), init=None) -> dict:
     """Train a detector; returns a summary dict (iterations, seconds, last losses, val AP).
+
+    ``init``: a checkpoint whose weights a new run starts from (every tensor whose name and
+    shape match, :func:`tlnet.checkpoint.init_weights`; e.g. TLNet from a mono model); the
+    run's own schedule, optimiser and random state start fresh, and its provenance records it.
 
     ``max_iterations`` stops early (tests, benchmarks); the schedule itself is unchanged.
     On ``resume`` the configuration saved in the checkpoint is used; ``resume_overrides``
@@ -225,6 +230,11 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
     out = Path(out_dir)
     if not resume:
         resolve_device(cfg.train.device, "train.device")  # a bad device fails before the run folder is made
+    init_state = None
+    if init is not None:
+        if resume:
+            raise TLNetError("--init starts a new run; a resumed run continues from its own last.pt", out)
+        init_state = (Path(init), load_checkpoint_file(init))  # a bad file fails before the run folder is made
     out.mkdir(parents=True, exist_ok=True)
     last = out / "last.pt"
     if last.exists() and not resume:
@@ -258,7 +268,7 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
                                  f"resume it with the same global batch (now {ctx.world} x {cfg.train.batch_size})",
                                  last)
         return _train(cfg, ctx, device, data_root, split, out, state, val_split, progress, max_iterations,
-                      bool(resume and resume_overrides))
+                      bool(resume and resume_overrides), init_state)
     finally:
         distributed.teardown(ctx)
 
@@ -297,7 +307,7 @@ class _Run:
 
 
 def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_split, progress, max_iterations,
-           rewrite_config: bool) -> dict:
+           rewrite_config: bool, init_state=None) -> dict:
     from tqdm import tqdm
 
     main = ctx.main
@@ -310,13 +320,14 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
     if state is None:
         _set_anchor_size(cfg, ds, out, main)
     model, scaler = _make_model(cfg, ctx, device)
+    initialised = init_weights(model, init_state[1], init_state[0]) if init_state is not None else None
     total = int(sum(cfg.train.stage_iters))
     start = 0
     optimizer = make_optimizer(model, cfg, 1)
     if state is not None:
         start, optimizer = _resume(state, out, model, scaler, cfg, ctx, device, total)
     net = distributed.wrap(model, ctx)
-    record, clock = _start_record(out, device, model, cfg, start, main)
+    record, clock = _start_record(out, device, model, cfg, start, main, initialised)
     eligible = _eligible_frames(ds, cfg)
     cache = FrameCache(ds, cfg.model)
     stop = total if max_iterations is None else min(total, start + max_iterations)
@@ -399,11 +410,15 @@ def _restore_rng(state: dict, last: Path, scaler, cfg: Config, ctx, device, star
                          f"({type(exc).__name__})", last) from None
 
 
-def _start_record(out: Path, device, model, cfg: Config, start: int, main: bool) -> tuple:
-    """(this call's provenance entry, its start time); rank 0 adds the entry to the run's."""
+def _start_record(out: Path, device, model, cfg: Config, start: int, main: bool, initialised=None) -> tuple:
+    """(this call's provenance entry, its start time); rank 0 adds the entry to the run's.
+    ``initialised``: what :func:`tlnet.checkpoint.init_weights` took, for a run started with
+    ``--init``."""
     # what produced this run (one entry per tlnet train call; a resumed run adds one)
     record = {**provenance.collect(device, model.precision), "iterations_from": start, "iterations_to": start,
               "wall_s": 0.0, "config": cfg.to_dict()}
+    if initialised is not None:
+        record["init"] = initialised
     clock = time.time()
     if main:
         provenance.append_run(out, record)

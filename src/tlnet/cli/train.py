@@ -20,6 +20,10 @@ def register(sub) -> None:
                         "settings, e.g. a longer train.stage_iters)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set train.lr=3e-4 (repeatable)")
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from another checkpoint's weights (every tensor whose name and shape match, e.g. "
+                        "TLNet from a mono model); the schedule, optimiser and random state start fresh, and "
+                        "RUN/provenance.json records it")
     p.add_argument("--max-iterations", type=int, default=None, help="stop after this many iterations (schedule unchanged)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -42,7 +46,7 @@ def run(args) -> int:
             print("resolved config:\n" + cfg.to_json())
     res = train(cfg, args.data, args.split, args.out, resume=args.resume, val_split=args.val_split,
                 progress=not args.no_progress, max_iterations=args.max_iterations,
-                resume_overrides=args.overrides if args.resume else ())
+                resume_overrides=args.overrides if args.resume else (), init=args.init)
     if not main:
         return 0
     print(f"trained {res['iterations']} iterations in {res['seconds']:.0f} s "
