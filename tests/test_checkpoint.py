@@ -224,6 +224,7 @@ def test_an_old_style_checkpoint_loads_predicts_the_same_and_resumes(run, scene,
     cfg = config_from_dict(state["config"])
     source = TLNet(cfg.model)
     source.load_state_dict(state["model"])
+    source.pixel_centres = False  # how files of format 1 map projected pixels into the input
     source.eval()
     source.set_precision(cfg.train.precision, cfg.train.channels_last)
     old = {"format": "tlnet-checkpoint-1", "mode": cfg.model.mode, "config": cfg.to_dict(), "iteration": 4,
@@ -234,6 +235,7 @@ def test_an_old_style_checkpoint_loads_predicts_the_same_and_resumes(run, scene,
     (tmp_path / "r").mkdir()
     torch.save(old, tmp_path / "r" / "last.pt")
     model, _ = load_model(tmp_path / "r" / "last.pt", "cpu")
+    assert model.pixel_centres is False  # decided by the file's format, not by a setting
     frame = KittiDataset(scene, "train", stereo=True)[0]
     with torch.inference_mode():
         a, b = predict_frame(source, frame), predict_frame(model, frame)
@@ -244,6 +246,10 @@ def test_an_old_style_checkpoint_loads_predicts_the_same_and_resumes(run, scene,
     res = train(make_config("tiny", mode="stereo"), scene, "train", tmp_path / "r", resume=True, progress=False,
                 resume_overrides=["train.stage_iters=1,1,2,1"])
     assert res["iterations"] == 1
+    # the resumed run keeps its mapping, and says so in the files it writes
+    assert torch.load(tmp_path / "r" / "final.pt", weights_only=True)["format"] == "tlnet-checkpoint-1"
+    # and a file of today's format keeps pixel centres
+    assert state["format"] == FORMAT == "tlnet-checkpoint-2" and load_model(run / "final.pt", "cpu")[0].pixel_centres
 
 
 # ------------------------------------------------------------------ devices

@@ -45,7 +45,7 @@ def test_anchor_pool_is_computed_once_per_camera_and_plane(scene):  # noqa: F811
     assert rois.shape == (2, len(anchors), 5) and rois.dtype == torch.float32
     assert torch.equal(rois[:, :, 0], torch.tensor([[0.0], [1.0]]).expand(2, len(anchors)))
     sx = cfg.image_width / inp.image_size[0]
-    ref = project_box3d_to_2d(anchors, inp.P3, inp.image_size)[0][:, 0] * sx
+    ref = (project_box3d_to_2d(anchors, inp.P3, inp.image_size)[0][:, 0] + 0.5) * sx  # pixel centres kept
     np.testing.assert_allclose(rois[1, :, 1].numpy(), ref, rtol=1e-6, atol=1e-4)
 
 

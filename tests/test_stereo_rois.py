@@ -12,6 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from torchvision.ops import roi_align
 
 from tlnet.config import make_config
 from tlnet.geometry import (
@@ -61,6 +62,12 @@ def scale(model):
     return np.array([sx, sy, sx, sy])
 
 
+def to_input(b, model):
+    """(N, 4) original-image boxes (pixel centres at integers) in the model's input
+    coordinates (pixel j over [j, j + 1)): (u + 0.5) * s."""
+    return (b + 0.5) * scale(model)
+
+
 def frame(model, P2=P2_KITTI, P3=P3_KITTI, images=None):
     w_in, h_in = model.input_size
     if images is None:
@@ -90,8 +97,8 @@ def assert_marked(crops, value):
 
 
 def expected_rois(model, boxes, P2, P3):
-    left = np.stack([hand_box2d(b, P2) for b in boxes]) * scale(model)
-    right = np.stack([hand_box2d(b, P3) for b in boxes]) * scale(model)
+    left = to_input(np.stack([hand_box2d(b, P2) for b in boxes]), model)
+    right = to_input(np.stack([hand_box2d(b, P3) for b in boxes]), model)
     return left, right
 
 
@@ -133,8 +140,8 @@ def test_car_rois_are_the_clipped_projections_in_both_views(model):
     left, _ = project_box3d_to_2d(cars, P2_KITTI, (W, H))
     right, _ = project_box3d_to_2d(cars, P3_KITTI, (W, H))
     assert left[2, 0] == 0 and right[2, 0] == 0  # the third car is truncated in both views
-    np.testing.assert_allclose(rois[0, :, 1:], left * scale(model), atol=1e-4)
-    np.testing.assert_allclose(rois[1, :, 1:], right * scale(model), atol=1e-4)
+    np.testing.assert_allclose(rois[0, :, 1:], to_input(left, model), atol=1e-4)
+    np.testing.assert_allclose(rois[1, :, 1:], to_input(right, model), atol=1e-4)
     assert (rois[1, :2, [1, 3]] < rois[0, :2, [1, 3]]).all()  # the uncut cars: right RoI left of the left one
 
 
@@ -183,7 +190,7 @@ def test_flip_swaps_the_cameras_geometrically(model):
     left, right = (np.stack([hand_box2d(b, P) for b in BOXES]) for P in (P2_KITTI, P3_KITTI))
 
     def mirrored(b):
-        return np.stack([(W - 1) - b[:, 2], b[:, 1], (W - 1) - b[:, 0], b[:, 3]], 1) * scale(model)
+        return to_input(np.stack([(W - 1) - b[:, 2], b[:, 1], (W - 1) - b[:, 0], b[:, 3]], 1), model)
 
     np.testing.assert_allclose(rois[1, :, 1:], mirrored(left), atol=1e-4)
     np.testing.assert_allclose(rois[0, :, 1:], mirrored(right), atol=1e-4)
@@ -207,3 +214,41 @@ def test_flipped_right_crop_reads_the_mirrored_projection(model, stage):
     crop_l2, crop_r2 = model.roi_crops(back.images, back.gt_boxes, back, stage)
     assert_marked(crop_l2, LEFT_MARK)
     assert_marked(crop_r2, RIGHT_MARK)
+
+
+# ------------------------------------------------------------------ projected pixels into the input
+
+def test_pixel_coordinates_map_into_the_input_with_their_centres_kept():
+    from tlnet.model.alignment import input_projection
+    from tlnet.model.inputs import to_input_coords
+
+    # by hand, an image 100 px wide shown at 50 (s = 0.5): original pixel 0 (u in [-0.5, 0.5))
+    # is the left half of input pixel 0 ([0, 1)), its centre at 0.25; u = 0.5, where pixels 0
+    # and 1 meet, is input pixel 0's centre 0.5; the last pixel's centre u = 99 is 49.75
+    np.testing.assert_allclose(to_input_coords(np.array([0.0, 0.5, 99.0]), 0.5), [0.25, 0.5, 49.75])
+    # the mapping of format-1 checkpoints: half an original pixel (0.25 input pixels) low
+    np.testing.assert_allclose(to_input_coords(np.array([0.0, 0.5, 99.0]), 0.5, False), [0.0, 0.25, 49.5])
+    # RoIAlign (aligned=True) on a ramp whose input pixel j holds j: a tiny RoI centred on a
+    # mapped coordinate reads the input pixel index the resize puts u at, (u + 0.5) s - 0.5:
+    # the alignment's own mapping (input_projection)
+    s, u = 0.5, np.array([10.0, 37.3, 60.5])
+    ramp = torch.arange(64, dtype=torch.float32).view(1, 1, 1, 64).expand(1, 1, 4, 64).contiguous()
+    c = torch.as_tensor(to_input_coords(u, s), dtype=torch.float32)
+    rois = torch.stack([torch.zeros(3), c - 0.01, torch.full((3,), 1.0), c + 0.01, torch.full((3,), 3.0)], 1)
+    read = roi_align(ramp, rois, output_size=1, spatial_scale=1.0, sampling_ratio=1, aligned=True).flatten()
+    P = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0]])  # u = x / z
+    expect = input_projection(P, (128, 8), (64, 4)) @ np.stack([u, np.zeros(3), np.ones(3), np.ones(3)])
+    np.testing.assert_allclose(read.numpy(), (u + 0.5) * s - 0.5, atol=1e-5)
+    np.testing.assert_allclose(read.numpy(), expect[0], atol=1e-5)
+
+
+def test_the_pool5_cells_and_objectness_targets_keep_pixel_centres():
+    from tlnet.model.anchors import centre_cells
+
+    # a 320 x 64 image at 160 x 32 (s = 0.5, 5 cells of 32 input px, i.e. 64 original px):
+    # u = 63.2 lies in original pixel 63, the last of cell 0 ([0, 64) in continuous
+    # coordinates is u in [-0.5, 63.5)); the old mapping put u = 63.8 (pixel 64) in cell 0 too
+    uv = np.array([[63.2, 10.0], [63.8, 10.0], [64.0, 10.0]])
+    cells = centre_cells(None, None, (320, 64), (160, 32), 32, uv=uv)
+    assert cells[:, 1].tolist() == [0, 1, 1]
+    assert centre_cells(None, None, (320, 64), (160, 32), 32, uv=uv, pixel_centres=False)[:, 1].tolist() == [0, 0, 1]

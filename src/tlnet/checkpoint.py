@@ -1,8 +1,8 @@
 """Checkpoint files and device names: the one place tlnet reads and writes ``.pt`` files.
 
-A checkpoint (format ``tlnet-checkpoint-1``) is a dict saved with :func:`torch.save`::
+A checkpoint (format ``tlnet-checkpoint-2``) is a dict saved with :func:`torch.save`::
 
-    format          "tlnet-checkpoint-1"
+    format          "tlnet-checkpoint-2" (or -1, below)
     mode            "mono" | "stereo" (also in the config; kept for quick inspection)
     config          Config.to_dict(): nested dicts of str/int/float/bool and tuples
     iteration       int, iterations done
@@ -26,8 +26,12 @@ to those types (checked before saving), so every checkpoint tlnet writes reads b
 
 Old checkpoints: the layout above is the one tlnet has always written, and it never
 held anything but tensors and plain values (every checkpoint of the project's runs was
-checked to load with ``weights_only=True``). So the format tag stays
-``tlnet-checkpoint-1``, no converter is needed, and no global (numpy's array
+checked to load with ``weights_only=True``). The format tag says how the model maps a
+projected pixel coordinate into its input: ``tlnet-checkpoint-2`` keeps pixel centres
+(u -> (u + 0.5) * sx, :func:`tlnet.model.inputs.to_input_coords`), ``tlnet-checkpoint-1``
+(every file written before) maps u -> u * sx, half an original pixel off, and is read
+and resumed with that mapping, so its weights see what they were trained on. No
+converter is needed, and no global (numpy's array
 reconstruction, say) is added to torch's allow-list: a file that needs one did not come
 from tlnet's writer and is refused with a one-line message, as is any other pickled
 object. Keys added later (``grad_scaler``, ``extra`` entries, config settings, see
@@ -53,7 +57,9 @@ from .atomic import atomic_path
 from .config import Config, config_from_dict
 from .errors import TLNetError
 
-FORMAT = "tlnet-checkpoint-1"
+FORMAT = "tlnet-checkpoint-2"
+# format tag -> whether the model keeps pixel centres (TLNet.pixel_centres)
+FORMATS = {"tlnet-checkpoint-1": False, "tlnet-checkpoint-2": True}
 # what every reader needs; resuming also needs RESUME_KEYS
 REQUIRED_KEYS = ("config", "model", "iteration")
 RESUME_KEYS = ("optimizer", "optimizer_kind", "torch_rng")
@@ -118,7 +124,7 @@ def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=N
     a bug in the caller, rather than an unreadable file later.
     """
     state = {
-        "format": FORMAT,
+        "format": FORMAT if getattr(model, "pixel_centres", True) else "tlnet-checkpoint-1",
         "mode": cfg.model.mode,
         "config": cfg.to_dict(),
         "iteration": int(iteration),
@@ -189,9 +195,10 @@ def load_checkpoint_file(path) -> dict:
     if not isinstance(state, dict) or "format" not in state:
         raise TLNetError("not a tlnet checkpoint (no format tag)", path)
     fmt = state["format"]
-    if fmt != FORMAT:
+    if fmt not in FORMATS:
         if isinstance(fmt, str) and fmt.startswith("tlnet-checkpoint-"):
-            raise TLNetError(f"checkpoint format {fmt!r} is not one this version of tlnet reads ({FORMAT}); "
+            raise TLNetError(f"checkpoint format {fmt!r} is not one this version of tlnet reads "
+                             f"({', '.join(FORMATS)}); "
                              "it was written by another version", path)
         raise TLNetError(f"not a tlnet checkpoint (format {fmt!r})", path)
     missing = [k for k in REQUIRED_KEYS if k not in state]
@@ -263,6 +270,8 @@ def load_weights(model, state: dict, path, cfg: Config | None = None) -> None:
     """
     weights = compatible_state(model, state["model"])
     own = model.state_dict()
+    # the weights' own projection mapping: a file of format 1 was trained half a pixel off
+    model.pixel_centres = FORMATS.get(state.get("format"), True)
     missing = [k for k in own if k not in weights]
     unexpected = [k for k in weights if k not in own]
     shapes = [(k, tuple(weights[k].shape), tuple(v.shape)) for k, v in own.items()
@@ -337,5 +346,5 @@ def check_resumable(state: dict, path) -> None:
         raise TLNetError("cannot resume from this checkpoint: its optimizer or random-number state is malformed", path)
 
 
-__all__ = ["FORMAT", "resolve_device", "save_checkpoint", "load_checkpoint_file", "checkpoint_config",
+__all__ = ["FORMAT", "FORMATS", "resolve_device", "save_checkpoint", "load_checkpoint_file", "checkpoint_config",
            "load_weights", "init_weights", "build_model", "compatible_state", "check_resumable", "describe"]

@@ -72,23 +72,27 @@ def frame_anchors(grid: np.ndarray, size: tuple, plane, P2, image_size, min_dept
     return anchors
 
 
-def centre_cells(boxes: np.ndarray, P2, image_size, input_size, cell: int = 32, uv=None) -> np.ndarray:
+def centre_cells(boxes: np.ndarray, P2, image_size, input_size, cell: int = 32, uv=None,
+                 pixel_centres: bool = True) -> np.ndarray:
     """(N, 2) integer (row, col) pool5 cells under the projected 3D centres of boxes.
 
-    Centres are projected with P2 (or given as ``uv`` pixels), scaled to the network
-    input (input_size = (W_in, H_in)) and clipped into the grid, so truncated objects
-    map to border cells.
+    Centres are projected with P2 (or given as ``uv`` pixels), mapped to the network
+    input (input_size = (W_in, H_in); :func:`tlnet.model.inputs.to_input_coords`) and
+    clipped into the grid, so truncated objects map to border cells.
     """
+    from .inputs import to_input_coords
+
     if uv is None:
         uv = project_points(gravity_center(boxes), P2)
     sx, sy = input_size[0] / image_size[0], input_size[1] / image_size[1]
-    cols = np.clip(np.floor(np.nan_to_num(uv[:, 0]) * sx / cell), 0, input_size[0] // cell - 1)
-    rows = np.clip(np.floor(np.nan_to_num(uv[:, 1]) * sy / cell), 0, input_size[1] // cell - 1)
+    u, v = np.nan_to_num(uv[:, 0]), np.nan_to_num(uv[:, 1])
+    cols = np.clip(np.floor(to_input_coords(u, sx, pixel_centres) / cell), 0, input_size[0] // cell - 1)
+    rows = np.clip(np.floor(to_input_coords(v, sy, pixel_centres) / cell), 0, input_size[1] // cell - 1)
     return np.stack([rows, cols], axis=1).astype(np.int64)
 
 
 def objectness_targets(boxes, box2d, P2, image_size, input_size, rule="paper", radius=1.8,
-                       box_fraction=0.25, cell: int = 32) -> np.ndarray:
+                       box_fraction=0.25, cell: int = 32, pixel_centres: bool = True) -> np.ndarray:
     """Front-view objectness ground truth on the pool5 grid.
 
     Args:
@@ -99,6 +103,8 @@ def objectness_targets(boxes, box2d, P2, image_size, input_size, rule="paper", r
             widths of a projected 3D box centre; "official": when its centre lies in the
             central ``+-box_fraction`` (w, h) region of a 2D box (the cell holding the
             box centre always counts).
+        pixel_centres: the model's mapping of pixel coordinates into its input
+            (:func:`tlnet.model.inputs.to_input_coords`).
 
     Returns:
         (H_in/cell, W_in/cell) float32 map of 0 (background) / 1 (foreground).
@@ -107,18 +113,20 @@ def objectness_targets(boxes, box2d, P2, image_size, input_size, rule="paper", r
     target = np.zeros((gh, gw), np.float32)
     if len(boxes) == 0:
         return target
+    from .inputs import to_input_coords
+
     sx, sy = input_size[0] / image_size[0], input_size[1] / image_size[1]
     cu = (np.arange(gw) + 0.5) * cell
     cv = (np.arange(gh) + 0.5) * cell
     if rule == "paper":
         uv = project_points(gravity_center(boxes), P2)
         ok = np.isfinite(uv).all(axis=1)
-        uv = uv[ok] * [sx, sy]
+        uv = to_input_coords(uv[ok], np.array([sx, sy]), pixel_centres)
         d2 = (cv[:, None, None] - uv[None, None, :, 1]) ** 2 + (cu[None, :, None] - uv[None, None, :, 0]) ** 2
         if uv.shape[0]:
             target[(d2 < (radius * cell) ** 2).any(axis=2)] = 1.0
     elif rule == "official":
-        b = np.asarray(box2d, dtype=np.float64) * [sx, sy, sx, sy]
+        b = to_input_coords(np.asarray(box2d, dtype=np.float64), np.array([sx, sy, sx, sy]), pixel_centres)
         mu, mv = (b[:, 0] + b[:, 2]) / 2, (b[:, 1] + b[:, 3]) / 2
         hw, hh = (b[:, 2] - b[:, 0]) * box_fraction, (b[:, 3] - b[:, 1]) * box_fraction
         inside = (np.abs(cu[None, :, None] - mu) <= hw) & (np.abs(cv[:, None, None] - mv) <= hh)

@@ -44,7 +44,7 @@ from .anchors import (anchor_grid, centre_cells, encode_refine, encode_rpn, fram
 from .backbone import VGGPyramid
 from .coherence import fuse, fused_channels
 from .heads import GEOMETRY_FEATURES, RefineHead, RPNHead, box_geometry
-from .inputs import FrameInput, Targets, make_input, preprocess, stack_images
+from .inputs import FrameInput, Targets, make_input, preprocess, stack_images, to_input_coords
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import depth_jitter, refine_targets, rpn_targets, sample, sample_rpn
@@ -88,6 +88,9 @@ class TLNet(nn.Module):
         # one ground grid per class (Pedestrian and Cyclist may use a finer stride)
         self.grids = [anchor_grid(class_stride(cfg, c), cfg.anchor_depth, cfg.anchor_lateral) for c in cfg.classes]
         self.grid = self.grids[0]
+        # projected pixels map into the input with their centres kept (tlnet.model.inputs.
+        # to_input_coords); a checkpoint of format 1 sets it False (tlnet.checkpoint.FORMATS)
+        self.pixel_centres = True
         self.precision = "fp32"  # set_precision changes it; weights stay float32 whatever it is
         self.channels_last = False
         self.timer = None  # a tlnet.timing.PartTimer: time each part of a step (benchmarks)
@@ -182,7 +185,8 @@ class TLNet(nn.Module):
         sx, sy = self.input_size[0] / inp.image_size[0], self.input_size[1] / inp.image_size[1]
         scale = torch.tensor([sx, sy, sx, sy], dtype=torch.float64, device=self.device)
         b = torch.as_tensor(np.asarray(boxes, dtype=np.float64).reshape(-1, 7), device=self.device)
-        b2d = torch.nan_to_num(project_box3d_to_2d_torch(b, cams, inp.image_size)) * scale  # (V, N, 4)
+        b2d = to_input_coords(torch.nan_to_num(project_box3d_to_2d_torch(b, cams, inp.image_size)), scale,
+                              self.pixel_centres)  # (V, N, 4)
         view = first + torch.arange(len(cams), dtype=torch.float64, device=self.device)[:, None, None]
         return torch.cat([view.expand(-1, b2d.shape[1], 1), b2d], dim=2).float()
 
@@ -255,7 +259,7 @@ class TLNet(nn.Module):
         plane files, or one camera, reuses them)."""
         cfg = self.cfg
         key = (np.asarray(inp.P2, dtype=np.float64).tobytes(), np.asarray(inp.plane, dtype=np.float64).tobytes(),
-               tuple(inp.image_size), tuple(cfg.anchor_size), cfg.anchor_min_depth)
+               tuple(inp.image_size), tuple(cfg.anchor_size), cfg.anchor_min_depth, self.pixel_centres)
         hit = self._pools.get(key)
         if hit is not None:
             self._pools.move_to_end(key)
@@ -268,7 +272,8 @@ class TLNet(nn.Module):
             uvs.append(uv)
             labels.append(np.full(len(pool), k, np.int64))
         pool, uv, label = (np.concatenate(a) for a in (pools, uvs, labels))
-        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL, uv=uv) if len(pool) else \
+        cells = centre_cells(pool, inp.P2, inp.image_size, self.input_size, CELL, uv=uv,
+                             pixel_centres=self.pixel_centres) if len(pool) else \
             np.zeros((0, 2), np.int64)
         # saturated probabilities (many exactly 1.0) are ordered by a fixed pseudo-random key
         tiebreak = np.random.default_rng(len(pool)).random(len(pool))
@@ -310,7 +315,7 @@ class TLNet(nn.Module):
         boxes, box2d = (inp.gt_boxes, inp.gt_box2d) if gt is None else (gt.boxes, gt.box2d)
         o = cfg.objectness
         target = objectness_targets(boxes, box2d, inp.P2, inp.image_size, self.input_size, o.rule, o.radius,
-                                    o.box_fraction, CELL)
+                                    o.box_fraction, CELL, self.pixel_centres)
         logits = logits[0] if logits.dim() == 4 else logits
         return _objectness_loss(logits, torch.from_numpy(target).long().to(logits.device))
 

@@ -88,6 +88,18 @@ class Targets:
         return cls(inp.gt_boxes, inp.gt_box2d, rng, inp.gt_labels)
 
 
+def to_input_coords(u, scale, pixel_centres: bool = True):
+    """Original-image pixel coordinates -> the network input's continuous coordinates.
+
+    A projection (and a KITTI 2D box) puts pixel j's centre at u = j; RoIAlign with
+    ``aligned=True``, and the pool5 grid, put input pixel j over [j, j + 1), its centre at
+    j + 0.5. The resize (:func:`preprocess`, half-pixel centres) maps original pixel j onto
+    input [j * s, (j + 1) * s), so u goes to (u + 0.5) * s. ``pixel_centres=False`` is the
+    mapping u * s of checkpoints of format 1 (:data:`tlnet.checkpoint.FORMATS`), which sits
+    every coordinate 0.5 * s input pixels low. ``u`` and ``scale`` broadcast (numpy or torch)."""
+    return (u + 0.5) * scale if pixel_centres else u * scale
+
+
 def preprocess(image: np.ndarray, cfg: ModelConfig) -> torch.Tensor:
     """(H, W, 3) uint8 RGB -> (3, H_in, W_in) float32 resized and mean-subtracted."""
     t = torch.from_numpy(np.array(image, dtype=np.uint8, copy=True)).permute(2, 0, 1).float()[None]
