@@ -34,7 +34,9 @@ def objectness_fit(model, ds, cfg):
                 logits = model.features(x)[2]
                 losses.append(float(model.objectness_loss(logits, x)))
                 prob = torch.softmax(logits, 1)[0, 1].numpy()
-                uv = project_points(gravity_center(x.gt_boxes), x.P2) * np.divide(model.input_size, x.image_size)
+                # input coordinates keep pixel centres: (u + 0.5) * s (tlnet.model.inputs.to_input_coords)
+                uv = (project_points(gravity_center(x.gt_boxes), x.P2) + 0.5) * np.divide(model.input_size,
+                                                                                        x.image_size)
                 cells = np.zeros(prob.shape, bool)
                 cells[np.clip(uv[:, 1] // CELL, 0, prob.shape[0] - 1).astype(int),
                       np.clip(uv[:, 0] // CELL, 0, prob.shape[1] - 1).astype(int)] = True
@@ -107,3 +109,16 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     stamp = (out / "mono" / "final.pt").stat().st_mtime_ns
     assert main(args) == 0  # second run reuses the trained models
     assert (out / "mono" / "final.pt").stat().st_mtime_ns == stamp
+
+
+def test_the_demo_seed_seeds_both_trainings_and_an_explicit_seed_wins(tmp_path, monkeypatch):
+    import tlnet.training
+    from tlnet.demo import _train_models
+
+    seen = []
+    monkeypatch.setattr(tlnet.training, "train", lambda cfg, *a, **k: seen.append((cfg.model.mode, cfg.train.seed)))
+    _train_models(tmp_path, tmp_path / "data", [], False, {}, seed=2)
+    assert seen == [("mono", 2), ("stereo", 2)]
+    seen.clear()
+    _train_models(tmp_path, tmp_path / "data", ["train.seed=7"], False, {}, seed=2)
+    assert seen == [("mono", 7), ("stereo", 7)]

@@ -32,8 +32,14 @@ from .evaluation.report import paper_tables
 
 
 def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,
-             overrides=()) -> dict:
-    """Run the whole demo; returns {"results": {mode: eval dict}, "seconds": ..., "report": path}."""
+             overrides=(), minutes: float | None = None, iterations: int | None = None) -> dict:
+    """Run the whole demo; returns {"results": {mode: eval dict}, "seconds": ..., "report": path,
+    "plan": the schedule plan or None}.
+
+    The schedule: an explicit ``train.stage_iters`` override as it is; else ``iterations``
+    per model in the ``demo`` preset's stage proportions; else the plan OUT/plan.json holds
+    (a resumed demo); else, with ``minutes``, one sized on this machine so that the whole
+    demo ends within them (:func:`plan_schedule`); else the preset's own."""
     from .data.synth import generate_dataset
 
     t0 = time.time()
@@ -43,12 +49,71 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     if not (data / "ImageSets" / "val.txt").exists():
         generate_dataset(data, frames, seed=seed, force=data.exists(), progress=progress)
     timing = {}
-    _train_models(out, data, overrides, progress, timing)
+    plan = _schedule(out, data, seed, overrides, minutes, iterations, t0)
+    _train_models(out, data, overrides, progress, timing, seed, plan)
     results = _evaluate_rows(out, data, progress, timing)
     pictures, coherence = _draw_pictures(out, data)
     report = out / "report.md"
-    atomic_write_text(report, "\n".join(_report_lines(out, frames, seed, results, pictures, coherence, timing, t0)))
-    return {"results": results, "seconds": time.time() - t0, "report": report, "timing": timing}
+    atomic_write_text(report, "\n".join(_report_lines(out, frames, seed, results, pictures, coherence, timing, t0,
+                                                      plan)))
+    return {"results": results, "seconds": time.time() - t0, "report": report, "timing": timing, "plan": plan}
+
+
+def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, t0: float):
+    """The demo's schedule plan ({"stage_iters": {mode: stages}, ...}), or None where an
+    explicit ``train.stage_iters`` override (or no budget) leaves the preset's; recorded in
+    OUT/plan.json and printed."""
+    from . import budget
+    from .config import make_config
+
+    if any(str(o).strip().startswith("train.stage_iters") for o in overrides):
+        return None
+    recorded = budget.read_plan(out / "plan.json")
+    if recorded is not None and iterations is None:
+        plan = recorded
+    elif iterations is not None or minutes is not None:
+        proportions = make_config("demo").train.stage_iters
+        if iterations is not None:
+            stages = budget.split_schedule(iterations, proportions)
+            plan = {"iterations": iterations, "stage_iters": {m: stages for m in MODES}}
+        else:
+            plan = plan_schedule(out, data, seed, overrides, minutes, t0)
+        budget.write_plan(out / "plan.json", {**plan, "stage_iters": {m: list(s) for m, s in
+                                                                       plan["stage_iters"].items()}})
+    else:
+        return None
+    for line in plan.get("lines") or [f"{m}: {sum(s):,} iterations ({','.join(map(str, s))})"
+                                      for m, s in plan["stage_iters"].items()]:
+        print(f"demo plan: {line}", flush=True)
+    return plan
+
+
+def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t0: float) -> dict:
+    """A schedule that ends the whole demo within ``minutes`` of ``t0`` on this machine: each
+    mode's training steps (:func:`tlnet.budget.probe_seconds`) and each row's inference
+    (:func:`tlnet.budget.probe_inference_seconds`) are measured, the time left after the
+    inference, the pictures and a margin goes to training, and both models train the same
+    number of iterations in the ``demo`` preset's stage proportions."""
+    from . import budget
+    from .config import make_config
+    from .data.kitti import read_split
+
+    cfgs = {m: make_config("demo", [f"train.seed={seed}", *overrides], mode=m) for m in MODES}
+    proportions = tuple(cfgs["stereo"].train.stage_iters)
+    stage_seconds = {m: budget.probe_seconds(c, data, "train") for m, c in cfgs.items()}
+    n_val = len(read_split(data / "ImageSets" / "val.txt"))
+    per_frame = {row: budget.probe_inference_seconds(cfgs[mode], data, "val", settings=settings)
+                 for row, (mode, settings) in ROWS.items()}
+    # inference of every val frame, the pictures' frames again, and evaluation, plots and report
+    rest = sum(per_frame.values()) * (n_val + 3) + 20.0
+    left = minutes * 60.0 - (time.time() - t0) - rest
+    budget_s = 0.95 * left  # what the probes do not see (loading, checkpoints) takes the rest
+    per_iteration = [budget.seconds_per_iteration(stage_seconds[m], proportions) for m in MODES]
+    total = budget.plan_total(budget_s, per_iteration)
+    stages = budget.split_schedule(total, proportions)
+    return {"minutes": minutes, "stage_iters": {m: stages for m in MODES}, "stage_seconds": stage_seconds,
+            "inference_seconds_per_frame": per_frame,
+            "lines": [budget.plan_line(m, stages, stage_seconds[m], proportions) for m in MODES]}
 
 
 def _clear_out(out: Path, force: bool) -> None:
@@ -60,9 +125,14 @@ def _clear_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict) -> None:
-    """Train (or finish training) each mode's model into OUT/MODE/final.pt; adds the
-    seconds of each training done to ``timing``."""
+def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict, seed: int = 0,
+                  plan: dict | None = None) -> None:
+    """Train (or finish training) each mode's model into OUT/MODE/final.pt, with
+    ``train.seed`` = the demo's ``seed`` (so that a demo's seeds 0, 1, 2 are three seeds of
+    data and training alike; an explicit ``--set train.seed`` wins); adds the seconds of each
+    training done to ``timing``. ``plan``: the schedule of each mode (:func:`_schedule`),
+    also written to OUT/MODE/plan.json."""
+    from . import budget
     from .config import make_config
     from .training import train
 
@@ -71,7 +141,11 @@ def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict
         ckpt = run_dir / "final.pt"
         if not ckpt.exists():
             t = time.time()
-            cfg = make_config("demo", list(overrides), mode=mode)
+            planned = [] if plan is None else [f"train.stage_iters={','.join(map(str, plan['stage_iters'][mode]))}"]
+            cfg = make_config("demo", [f"train.seed={seed}", *overrides, *planned], mode=mode)
+            if plan is not None:
+                run_dir.mkdir(parents=True, exist_ok=True)
+                budget.write_plan(run_dir / "plan.json", {**plan, "stage_iters": {mode: list(plan["stage_iters"][mode])}})
             train(cfg, data, "train", run_dir, resume=(run_dir / "last.pt").exists(), progress=progress)
             timing[f"train_{mode}_s"] = round(time.time() - t, 1)
 
@@ -163,8 +237,15 @@ def _coherence_picture(out: Path, first_frame, models: dict):
 
 
 def _report_lines(out: Path, frames: int, seed: int, results: dict, pictures: list, coherence, timing: dict,
-                  t0: float) -> list:
+                  t0: float, plan: dict | None = None) -> list:
     """The lines of OUT/report.md (paths in it relative to ``out``)."""
+    schedule = []
+    if plan is not None:
+        how = (f"sized to end the demo within {plan['minutes']:g} minutes on this machine" if "minutes" in plan
+               else f"{plan['iterations']} iterations a model, as asked")
+        schedule = [f"Schedule ({how}; recorded in plan.json, replayed by `tlnet demo --iterations N`): "
+                    + "; ".join(plan.get("lines") or [f"{m}: {sum(s)} iterations" for m, s in
+                                                       plan["stage_iters"].items()]) + ".", ""]
     lines = ["# tlnet demo report", "",
              f"Synthetic scenes: {frames} frames (seed {seed}), half for training and half for evaluation; "
              "`demo` preset (416x128 input, short staged schedule); evaluation on the val half, Car, "
@@ -173,6 +254,7 @@ def _report_lines(out: Path, frames: int, seed: int, results: dict, pictures: li
              "depth by the stereo depth alignment (`model.stereo_align`, beyond the paper: each box slid "
              "along its left ray to where the right image matches the left one, then rescored, suppressed "
              "once more and voted among the aligned boxes; same weights).", "",
+             *schedule,
              paper_tables(results), "",
              "AP|R40 of the same runs:", "", paper_tables(results, "R40"), "",
              "## Recall-precision curves", ""]

@@ -10,7 +10,14 @@ def register(sub) -> None:
                                    "Finished steps are reused; --force starts over.")
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     p.add_argument("--frames", type=int, default=240, help="synthetic frames, half train / half val (default: 240)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seeds the synthetic scenes and both trainings (default 0): seeds 0, 1, 2 are three seeds")
+    p.add_argument("--minutes", type=float, default=10.0,
+                   help="size the schedule so that the whole demo ends within this many minutes on this machine "
+                        "(default 10; its steps are measured first); a resumed demo keeps its plan (OUT/plan.json)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="train each model this many iterations (the preset's stage proportions) instead: replays "
+                        "a recorded plan exactly on any machine")
     p.add_argument("--force", action="store_true", help="delete OUT and start over")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override the demo preset, e.g. --set train.stage_iters=50,50,100,20")
@@ -21,7 +28,11 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..demo import paper_tables, run_demo
 
-    res = run_demo(args.out, args.frames, args.seed, args.force, not args.no_progress, args.overrides)
+    if args.minutes <= 0 or (args.iterations is not None and args.iterations < 1):
+        from ..errors import TLNetError
+        raise TLNetError("--minutes must be > 0 and --iterations >= 1")
+    res = run_demo(args.out, args.frames, args.seed, args.force, not args.no_progress, args.overrides,
+                   minutes=args.minutes, iterations=args.iterations)
     print("\nCar, synthetic val split, AP|R11 (easy / moderate / hard)\n")
     print(paper_tables(res["results"]))
     print(f"\nreport: {res['report']} ({res['seconds']:.0f} s)")

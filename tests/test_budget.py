@@ -1,0 +1,100 @@
+"""Time-budgeted schedules (tlnet.budget): the stage split, the plan's arithmetic, the
+probe, and the plans of `tlnet train --minutes` and `tlnet demo` (recorded, replayed)."""
+
+import json
+
+import pytest
+
+from tlnet import budget
+from tlnet.cli import main
+from tlnet.errors import TLNetError
+
+DEMO = (100, 200, 500, 100)  # the demo preset's stage proportions
+
+
+def test_a_total_splits_in_the_presets_proportions_by_hand():
+    assert budget.split_schedule(900, DEMO) == DEMO
+    # 10 x (1/9, 2/9, 5/9, 1/9) = 1.11, 2.22, 5.56, 1.11: 1, 2, 5, 1 and the one left to the
+    # largest remainder (stage 3's 0.56)
+    assert budget.split_schedule(10, DEMO) == (1, 2, 6, 1)
+    # 16: 1.78, 3.56, 8.89, 1.78 -> 1, 3, 8, 1 and three more by remainder: stages 3, 1, 4
+    assert budget.split_schedule(16, DEMO) == (2, 3, 9, 2)
+    assert sum(budget.split_schedule(2101, DEMO)) == 2101
+    with pytest.raises(TLNetError):
+        budget.split_schedule(0, DEMO)
+
+
+def test_the_plans_arithmetic_by_hand():
+    # stages costing 1, 2, 3, 3 s in the demo's proportions: (100 + 400 + 1500 + 300) / 900
+    assert budget.seconds_per_iteration((1, 2, 3, 3), DEMO) == pytest.approx(2300 / 900)
+    # 100 s for two models of 0.5 and 1.5 s an iteration: 50 iterations each
+    assert budget.plan_total(100, [0.5, 1.5]) == 50
+    assert budget.plan_total(1, [0.5, 1.5]) == budget.MIN_ITERATIONS  # never fewer
+    assert budget.plan_line("stereo", (210, 420, 1050, 210), (0.1, 0.1, 0.1, 0.1), DEMO) == \
+        "stereo: 1,890 iterations (210,420,1050,210) at 10.0 it/s"
+
+
+def test_a_malformed_plan_is_one_line_naming_it(tmp_path):
+    assert budget.read_plan(tmp_path / "plan.json") is None
+    (tmp_path / "plan.json").write_text('{"stage_iters": {"mono": "x"}}')
+    with pytest.raises(TLNetError, match="unreadable schedule plan") as err:
+        budget.read_plan(tmp_path / "plan.json")
+    assert str(tmp_path / "plan.json") in str(err.value)
+
+
+def test_the_probe_times_every_stage(scene):
+    from tlnet.config import make_config
+
+    seconds = budget.probe_seconds(make_config("tiny", mode="stereo"), scene, "train", steps=2)
+    assert len(seconds) == 4 and all(s > 0 for s in seconds) and seconds[3] == seconds[2]
+
+
+def test_train_minutes_plans_records_and_an_explicit_schedule_wins(scene, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(scene), "--preset", "tiny", "--out", str(out), "--minutes", "0.01",
+                 "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "plan for 0.01 minutes: stereo: 40 iterations (10,10,10,10)" in printed  # the least a plan trains
+    plan = json.loads((out / "plan.json").read_text())
+    config = json.loads((out / "config.json").read_text())
+    assert plan["stage_iters"]["stereo"] == config["train"]["stage_iters"] == [10, 10, 10, 10]
+    assert "trained 40 iterations" in printed
+    # an explicit schedule wins over the plan
+    out2 = tmp_path / "run2"
+    assert main(["train", "--data", str(scene), "--preset", "tiny", "--out", str(out2), "--minutes", "5",
+                 "--set", "train.stage_iters=1,1,1,1", "--no-progress"]) == 0
+    assert "train.stage_iters is given and wins" in capsys.readouterr().out and not (out2 / "plan.json").exists()
+    assert main(["train", "--data", str(scene), "--preset", "tiny", "--out", str(tmp_path / "r3"), "--minutes", "0",
+                 "--no-progress"]) == 2
+
+
+def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, capsys, monkeypatch):
+    import tlnet.demo as demo
+    import tlnet.training
+
+    trained = {}
+
+    def fake_train(cfg, data, split, run_dir, **kw):  # the schedule each model gets, no training
+        trained[cfg.model.mode] = tuple(cfg.train.stage_iters)
+        raise KeyboardInterrupt  # stop the demo here: the plan is what is tested
+
+    monkeypatch.setattr(tlnet.training, "train", fake_train)
+    out = tmp_path / "demo"
+    (out / "data" / "ImageSets").mkdir(parents=True)
+    (out / "data" / "ImageSets" / "val.txt").write_text("000000\n")
+    with pytest.raises(KeyboardInterrupt):
+        demo.run_demo(out, progress=False, iterations=16)
+    assert trained == {"mono": (2, 3, 9, 2)}
+    assert "demo plan: mono: 16 iterations (2,3,9,2)" in capsys.readouterr().out
+    assert json.loads((out / "plan.json").read_text())["stage_iters"] == {"mono": [2, 3, 9, 2],
+                                                                          "stereo": [2, 3, 9, 2]}
+    assert json.loads((out / "mono" / "plan.json").read_text())["stage_iters"] == {"mono": [2, 3, 9, 2]}
+    # a resumed demo keeps the recorded plan, whatever its budget; an explicit schedule wins
+    trained.clear()
+    with pytest.raises(KeyboardInterrupt):
+        demo.run_demo(out, progress=False, minutes=0.001)
+    assert trained == {"mono": (2, 3, 9, 2)}
+    trained.clear()
+    with pytest.raises(KeyboardInterrupt):
+        demo.run_demo(out, progress=False, minutes=10, overrides=["train.stage_iters=1,1,1,1"])
+    assert trained == {"mono": (1, 1, 1, 1)}
