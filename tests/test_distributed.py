@@ -209,9 +209,9 @@ def test_two_processes_of_one_frame_end_where_one_process_of_two_frames_does(ddp
     diff = relative_differences(a, b)
     # Rounding, not arrangement: one batch of 4 images and two of 2 (averaged by gloo) take other
     # kernels' summation orders, which differ by CPU (AVX2, AVX-512, AMX), and Adam turns the noise
-    # in near-zero gradients into whole steps: the bound of the test below (4.5e-4 measured on a
-    # Xeon), with the bulk of the weights held much closer
-    assert max(diff.values()) < 2e-3, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
+    # in near-zero gradients into whole steps: the bound of the 2 x 2 test below (a wrong
+    # arrangement is 0.28 off), with the bulk of the weights held much closer
+    assert max(diff.values()) < 2e-2, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
     assert np.median(list(diff.values())) < 1e-4
     # and training moved the weights by far more than that
     torch.manual_seed(0)  # the run's seed: its initial weights
@@ -302,7 +302,8 @@ def test_two_processes_of_two_frames_end_where_one_process_of_four_does(scene, t
     assert make_config("tiny").model.batchnorm
     diff = relative_differences(weights(tmp_path / "two_x2" / "final.pt"), weights(tmp_path / "one_x4" / "final.pt"))
     # Rounding, not arrangement: a batch of 8 images and two of 4 take other conv kernels' summation
-    # orders, and Adam turns the noise in near-zero bias gradients into whole steps. Measured on a
-    # Xeon with AVX-512: 4.5e-4 at most (a bias), 1.5e-5 over all weights; 1 process of 2 frames
-    # (another global batch) is 0.28 from one_x4, so 2e-3 still tells a wrong step apart 100 times over.
-    assert max(diff.values()) < 2e-3, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
+    # orders, and Adam turns the noise in near-zero bias gradients into whole steps. Measured: 4.5e-4
+    # at most (a bias) on a Xeon with AVX-512, 4.3e-3 on an EPYC with ATEN_CPU_CAPABILITY=default
+    # (scalar kernels); 1 process of 2 frames (another global batch) is 0.28 from one_x4, so 2e-2
+    # still tells a wrong step apart 14 times over, whatever the CPU's kernels.
+    assert max(diff.values()) < 2e-2, sorted(diff.items(), key=lambda kv: -kv[1])[:3]
