@@ -89,6 +89,9 @@ def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, ca
     assert json.loads((out / "plan.json").read_text())["stage_iters"] == {"mono": [2, 3, 9, 2],
                                                                           "stereo": [2, 3, 9, 2]}
     assert json.loads((out / "mono" / "plan.json").read_text())["stage_iters"] == {"mono": [2, 3, 9, 2]}
+    # another --iterations in the same folder is refused (its models may be trained already)
+    with pytest.raises(TLNetError, match="holds another plan"):
+        demo.run_demo(out, progress=False, iterations=20)
     # a resumed demo keeps the recorded plan, whatever its budget; an explicit schedule wins
     trained.clear()
     with pytest.raises(KeyboardInterrupt):

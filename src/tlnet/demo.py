@@ -69,7 +69,12 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
     if any(str(o).strip().startswith("train.stage_iters") for o in overrides):
         return None
     recorded = budget.read_plan(out / "plan.json")
-    if recorded is not None and iterations is None:
+    if recorded is not None and iterations is not None and recorded.get("iterations") != iterations:
+        # its models may be trained already: a second plan would no longer say what they are
+        held = ", ".join(f"{m} {sum(s)}" for m, s in recorded["stage_iters"].items())
+        raise TLNetError(f"the demo folder holds another plan ({held} iterations); --force starts over with "
+                         "--iterations", out / "plan.json")
+    if recorded is not None:
         plan = recorded
     elif iterations is not None or minutes is not None:
         proportions = make_config("demo").train.stage_iters
