@@ -11,8 +11,8 @@ from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import read_labels
 from tlnet.geometry import alpha_from_ry, project_points
 from tlnet.model.anchors import (
-    anchor_grid, bev_extents, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
-    iou_bev_axis_aligned, objectness_targets, to_axis_aligned,
+    anchor_grid, decode_refine, decode_rpn, encode_refine, encode_rpn, frame_anchors, from_axis_aligned,
+    objectness_targets, to_axis_aligned,
 )
 from tlnet.model.detector import TLNet, make_input
 from tlnet.model.matching import depth_jitter

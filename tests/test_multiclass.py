@@ -19,7 +19,6 @@ from tlnet.errors import TLNetError
 from tlnet.geometry import alpha_from_ry, project_box3d_to_2d
 from tlnet.inference import predict_frame
 from tlnet.model.detector import TLNet, make_input
-from tlnet.model.anchors import iou_bev_axis_aligned, to_axis_aligned
 from tlnet.model.matching import match, refine_targets, sample, sample_per_class, sample_rpn
 from tlnet.model.postprocess import class_rows, detections
 from tlnet.training import train
@@ -131,7 +130,7 @@ def test_the_refinement_judges_every_class_by_the_papers_thresholds():
     assert [round(iou(d, 0.84, 0.66), 4) for d in (0.3, 0.4, 0.5)] == [0.4737, 0.3548, 0.2537]
     assert round(iou(1.2, 3.9, 1.6), 4) == 0.5294
     car = np.array([-10.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0])
-    gt, labels = np.stack([car, PED]), np.array([0, 1])
+    gt = np.stack([car, PED])  # a Car and a Pedestrian
     props = np.stack([PED + [d, 0, 0, 0, 0, 0, 0] for d in (0.3, 0.4, 0.5)] + [car + [1.2, 0, 0, 0, 0, 0, 0]])
     base = ["model.classes=Car,Pedestrian", "model.add_gt_proposals=false"]
     # the paper's 0.6 / 0.5 for every class: the pedestrian's three near misses train as

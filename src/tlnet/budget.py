@@ -83,6 +83,8 @@ def plan_total(budget_s: float, per_iteration: list) -> int:
 
 
 def write_plan(path, plan: dict) -> None:
+    """Write a plan as JSON, atomically (its stage tuples become lists; :func:`read_plan`
+    reads them back as tuples)."""
     atomic_write_text(Path(path), json.dumps(plan, indent=2) + "\n")
 
 

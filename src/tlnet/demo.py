@@ -83,8 +83,7 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
             plan = {"iterations": iterations, "stage_iters": {m: stages for m in MODES}}
         else:
             plan = plan_schedule(out, data, seed, overrides, minutes, t0)
-        budget.write_plan(out / "plan.json", {**plan, "stage_iters": {m: list(s) for m, s in
-                                                                       plan["stage_iters"].items()}})
+        budget.write_plan(out / "plan.json", plan)
     else:
         return None
     for line in plan.get("lines") or [f"{m}: {sum(s):,} iterations ({','.join(map(str, s))})"
@@ -150,7 +149,7 @@ def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict
             cfg = make_config("demo", [f"train.seed={seed}", *overrides, *planned], mode=mode)
             if plan is not None:
                 run_dir.mkdir(parents=True, exist_ok=True)
-                budget.write_plan(run_dir / "plan.json", {**plan, "stage_iters": {mode: list(plan["stage_iters"][mode])}})
+                budget.write_plan(run_dir / "plan.json", {**plan, "stage_iters": {mode: plan["stage_iters"][mode]}})
             train(cfg, data, "train", run_dir, resume=(run_dir / "last.pt").exists(), progress=progress)
             timing[f"train_{mode}_s"] = round(time.time() - t, 1)
 

@@ -57,8 +57,7 @@ def run(args) -> int:
         from ..budget import write_plan
 
         Path(args.out).mkdir(parents=True, exist_ok=True)
-        write_plan(Path(args.out) / "plan.json", {**plan, "stage_iters": {m: list(s) for m, s in
-                                                                          plan["stage_iters"].items()}})
+        write_plan(Path(args.out) / "plan.json", plan)
     res = train(cfg, args.data, args.split, args.out, resume=args.resume, val_split=args.val_split,
                 progress=not args.no_progress, max_iterations=args.max_iterations,
                 resume_overrides=args.overrides if args.resume else (), init=args.init)
