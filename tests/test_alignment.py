@@ -232,7 +232,7 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
     monkeypatch.setattr(TLNet, "align", fake_align)
     for mode in ("stereo", "mono"):
         torch.manual_seed(0)
-        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align.rescore on: sqrt(score * 1)
+        cfg = make_config("tiny", ["model.score_threshold=0.0"], mode=mode)  # align.rescore on: score^(1 - w) * 1^w
         model = TLNet(cfg.model).eval()
         inp = make_input(frame, cfg.model)
         plain = model.predict(inp)
@@ -246,7 +246,7 @@ def test_detector_aligns_only_in_stereo_with_the_flag(scene, monkeypatch):
             assert np.array_equal(plain["scores"], aligned["scores"])
             assert np.array_equal(plain["boxes"], aligned["boxes"])
             continue
-        assert np.allclose(aligned["scores"], np.sqrt(plain["scores"]))
+        assert np.allclose(aligned["scores"], plain["scores"] ** (1 - cfg.model.align.rescore_weight))
         assert calls == [len(plain["boxes"])]
         assert np.allclose(aligned["boxes"], slide_along_ray(plain["boxes"], frame.P2, 1.0), equal_nan=True)
     assert len(calls) == 1
@@ -263,7 +263,7 @@ def _tiny_stereo_detections(scene):
     return model, inp, model.predict(inp)
 
 
-def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monkeypatch):
+def test_rescoring_by_a_weighted_geometric_mean_with_the_contrast_reorders(scene, monkeypatch):
     model, inp, plain = _tiny_stereo_detections(scene)
     n = len(plain["boxes"])
     assert n >= 3
@@ -276,11 +276,16 @@ def test_rescoring_by_the_geometric_mean_with_the_contrast_reorders(scene, monke
     # untrained model's scores differ in their last bits from one CPU to another
     model.cfg.align.nms_iou, model.cfg.align.vote_iou = 1.0, 0.0
     out = model.predict(inp)
-    expect = np.sqrt(plain["scores"] * np.maximum(contrast, 1e-3))  # the geometric mean
+    w = model.cfg.align.rescore_weight
+    expect = plain["scores"] ** (1 - w) * np.maximum(contrast, 1e-3) ** w  # by hand
     order = np.argsort(-expect, kind="stable")
     assert np.allclose(out["scores"], expect[order])
     assert np.array_equal(out["boxes"], plain["boxes"][order])
     assert np.array_equal(out["boxes"][-1], plain["boxes"][0])
+    # the weight 0.5 is the plain geometric mean, sqrt(score * contrast)
+    model.cfg.align.rescore_weight = 0.5
+    expect = np.sqrt(plain["scores"] * np.maximum(contrast, 1e-3))
+    assert np.allclose(model.predict(inp)["scores"], np.sort(expect)[::-1])
     model.cfg.align.rescore = False
     assert np.array_equal(model.predict(inp)["scores"], plain["scores"])
 
@@ -333,7 +338,8 @@ def test_boxes_that_meet_after_the_alignment_are_suppressed(scene, monkeypatch):
         "boxes": np.repeat(b[:1], len(b), axis=0), "contrast": np.ones(len(b))})())
     model.cfg.stereo_align = True
     out = model.predict(inp)
-    assert len(out["boxes"]) == 1 and out["scores"][0] == pytest.approx(np.sqrt(plain["scores"][0]))  # contrast 1
+    w = model.cfg.align.rescore_weight  # contrast 1: score^(1 - w)
+    assert len(out["boxes"]) == 1 and out["scores"][0] == pytest.approx(plain["scores"][0] ** (1 - w))
     model.cfg.align.nms_iou = 1.0
     assert len(model.predict(inp)["boxes"]) == len(plain["boxes"])
 
@@ -381,7 +387,7 @@ def test_voting_after_the_alignment_by_hand(scene, monkeypatch):
     voted = model.predict(inp)
     # the boxes of the top one's class all lie within 0.1 * (n - 1) m: all overlap it
     same = plain["labels"] == plain["labels"][0]
-    w = np.sqrt(plain["scores"][same])  # the aligned scores, contrast 1
+    w = plain["scores"][same] ** (1 - model.cfg.align.rescore_weight)  # the aligned scores, contrast 1
     expect = plain["boxes"][0, 2] + (w * 0.1 * np.flatnonzero(same)).sum() / w.sum()
     assert voted["boxes"][0, 2] == pytest.approx(expect)
     assert voted["scores"][0] == alone["scores"][0] and voted["boxes"][0, 6] == alone["boxes"][0, 6]

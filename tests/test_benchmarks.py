@@ -475,3 +475,27 @@ def test_scale_speed_reads_the_training_summary_and_its_layouts():
     for bad in ("1x0", "2", "axb"):
         with pytest.raises(ValueError):
             ss.parse_layout(bad)
+
+
+def test_roi_align_rebuilds_match_torchvision_inside_outside_and_at_the_edges():
+    # the figures of benchmarks/roi_align_speed.py compare like with like only if both rebuilds
+    # compute torchvision's RoIAlign (aligned=True, 2 x 2 samples): RoIs inside the map, over
+    # its edges, more than a pixel outside (zeros) and degenerate, on both images of a batch
+    import torch
+    from torchvision.ops import roi_align
+
+    ras = _load("roi_align_speed")
+    torch.manual_seed(0)
+    fmap = torch.randn(2, 3, 9, 13)
+    rois = torch.tensor([[0, 1.0, 1.0, 6.0, 5.0], [1, -3.0, -2.0, 4.0, 3.0], [0, 10.0, 6.0, 16.0, 12.0],
+                         [1, -9.0, -9.0, -4.0, -5.0], [0, 2.5, 3.5, 2.5, 3.5], [1, 0.2, 7.7, 12.9, 8.9]])
+    ref = roi_align(fmap, rois, 3, 1.0, 2, True)
+    assert ref[3].abs().max() == 0 and ref[0].abs().max() > 0  # wholly outside: zeros
+    for rebuild in (ras.by_grid_sample, ras.by_embedding_bag):
+        f1, f2 = fmap.clone().requires_grad_(), fmap.clone().requires_grad_()
+        grad = torch.randn_like(ref)
+        roi_align(f1, rois, 3, 1.0, 2, True).backward(grad)
+        out = rebuild(f2, rois, 3, 2)
+        out.backward(grad)
+        torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(f2.grad, f1.grad, atol=1e-5, rtol=1e-5)

@@ -84,11 +84,15 @@ def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, ca
     (out / "data" / "ImageSets" / "val.txt").write_text("000000\n")
     with pytest.raises(KeyboardInterrupt):
         demo.run_demo(out, progress=False, iterations=16)
-    assert trained == {"mono": (2, 3, 9, 2)}
-    assert "demo plan: mono: 16 iterations (2,3,9,2)" in capsys.readouterr().out
-    assert json.loads((out / "plan.json").read_text())["stage_iters"] == {"mono": [2, 3, 9, 2],
-                                                                          "stereo": [2, 3, 9, 2]}
-    assert json.loads((out / "mono" / "plan.json").read_text())["stage_iters"] == {"mono": [2, 3, 9, 2]}
+    assert trained == {"mono": (2, 3, 9, 2)}  # the base run, a mono model
+    printed = capsys.readouterr().out
+    assert "demo plan: base: 16 iterations (2,3,9,2)" in printed
+    assert "demo plan: stereo: 40 iterations (0,7,27,6), from base" in printed
+    # mono and TLNet, from the base's weights: FINE_SHARE of its iterations (at least 40) in the
+    # proportions 0:1:4:1
+    recorded = json.loads((out / "plan.json").read_text())
+    assert recorded["stage_iters"] == {"base": [2, 3, 9, 2], "mono": [0, 7, 27, 6], "stereo": [0, 7, 27, 6]}
+    assert json.loads((out / "base" / "plan.json").read_text())["stage_iters"] == {"base": [2, 3, 9, 2]}
     # another --iterations in the same folder is refused (its models may be trained already)
     with pytest.raises(TLNetError, match="holds another plan"):
         demo.run_demo(out, progress=False, iterations=20)
@@ -101,3 +105,38 @@ def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, ca
     with pytest.raises(KeyboardInterrupt):
         demo.run_demo(out, progress=False, minutes=10, overrides=["train.stage_iters=1,1,1,1"])
     assert trained == {"mono": (1, 1, 1, 1)}
+
+
+def test_the_demo_continues_mono_and_tlnet_from_one_base_model_unless_an_older_plan_says_otherwise(
+        tmp_path, monkeypatch):
+    import time
+
+    import tlnet.demo as demo
+    import tlnet.training
+
+    runs = []
+    monkeypatch.setattr(tlnet.training, "train", lambda cfg, data, split, run_dir, **kw: runs.append(
+        (run_dir.name, cfg.model.mode, tuple(cfg.train.stage_iters), kw.get("init"))))
+    plan = {"iterations": 16, "stage_iters": demo.stage_plan(16, DEMO)}
+    demo._train_models(tmp_path, tmp_path / "data", [], False, {}, plan=plan)
+    base = tmp_path / "base" / "final.pt"
+    assert runs == [("base", "mono", (2, 3, 9, 2), None), ("mono", "mono", (0, 7, 27, 6), base),
+                    ("stereo", "stereo", (0, 7, 27, 6), base)]
+    # a plan recorded before the base run trained both from scratch: replayed so
+    runs.clear()
+    demo._train_models(tmp_path / "old", tmp_path / "data", [], False, {},
+                       plan={"iterations": 16, "stage_iters": {"mono": (2, 3, 9, 2), "stereo": (2, 3, 9, 2)}})
+    assert [(r, init) for r, _, _, init in runs] == [("mono", None), ("stereo", None)]
+    # the budget: the base's iterations and FINE_SHARE times as many of mono's and TLNet's
+    # (TLNet's steps twice as dear as mono's) fill it
+    monkeypatch.setattr(budget, "probe_seconds", lambda cfg, *a, **k: [2.0] * 4 if cfg.model.mode == "stereo"
+                        else [1.0] * 4)
+    monkeypatch.setattr(budget, "probe_inference_seconds", lambda *a, **k: 0.0)
+    (tmp_path / "data" / "ImageSets").mkdir(parents=True)
+    (tmp_path / "data" / "ImageSets" / "val.txt").write_text("000000\n")
+    planned = demo.plan_schedule(tmp_path, tmp_path / "data", 0, [], 10.0, time.time())
+    # 0.95 x (600 s - 20 s for the report) / (1 s + share x 1 s + share x 2 s) per base iteration
+    base = int(0.95 * 580 / (1.0 + 3.0 * demo.FINE_SHARE))
+    assert sum(planned["stage_iters"]["base"]) == base > 40
+    assert planned["stage_iters"] == demo.stage_plan(base, DEMO)
+    assert sum(planned["stage_iters"]["stereo"]) == sum(planned["stage_iters"]["mono"]) == round(demo.FINE_SHARE * base)

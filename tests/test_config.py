@@ -246,10 +246,12 @@ def test_a_checkpoint_with_the_flat_keys_of_before_the_components_loads_them_in_
     d = cfg.to_dict()
     for component in ("align", "objectness"):
         for k, v in d["model"].pop(component).items():
-            d["model"][f"{component}_{k}"] = list(v) if isinstance(v, tuple) else v
+            if f"model.{component}.{k}" in MOVED_KEYS.values():  # a later key is absent: its default
+                d["model"][f"{component}_{k}"] = list(v) if isinstance(v, tuple) else v
     assert config_from_dict(d) == cfg
-    assert set(MOVED_KEYS.values()) == {k for k, _ in config_items(cfg) if k.startswith(("model.align.",
-                                                                                          "model.objectness."))}
+    components = {k for k, _ in config_items(cfg) if k.startswith(("model.align.", "model.objectness."))}
+    assert components - set(MOVED_KEYS.values()) == {"model.align.rescore_weight"}  # added after the move
+    assert set(MOVED_KEYS.values()) <= components
 
 
 # Numeric fields for which a large negative value can be valid, and why.

@@ -7,16 +7,15 @@ import numpy as np
 import torch
 
 from tlnet.cli import main
+from tlnet.config import make_config
 from tlnet.data.dataset import KittiDataset
 from tlnet.data.kitti import read_labels
 from tlnet.geometry import gravity_center, project_points
 from tlnet.inference import load_model
 from tlnet.model.detector import CELL, TLNet, make_input
 
-# stage 1 (objectness only) is the cheap one: its few extra iterations make the learning check robust
 TOY = ["model.widths=8,8,16,16,16", "model.convs_per_block=1,1,1,1,1", "model.pyramid_channels=8",
-       "model.image_height=64", "model.image_width=192", "model.rpn_fc=16", "model.refine_fc=16",
-       "train.stage_iters=10,2,2,2"]
+       "model.image_height=64", "model.image_width=192", "model.rpn_fc=16", "model.refine_fc=16"]
 
 
 def objectness_fit(model, ds, cfg):
@@ -72,7 +71,9 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     out = tmp_path / "demo"
     # no voting after the alignment (it averages the aligned boxes; tested on its own): each
     # aligned detection below is then one of the stereo model's, moved
-    args = ["demo", "--out", str(out), "--frames", "6", "--no-progress"] + \
+    # the demo's own plan, replayed at a toy size: a base mono model of 60 iterations, then mono
+    # and TLNet 40 each from its weights
+    args = ["demo", "--out", str(out), "--frames", "6", "--iterations", "60", "--no-progress"] + \
         sum((["--set", s] for s in TOY + ["model.align.vote_iou=0"]), [])
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -84,10 +85,13 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3
         assert (out / mode / "final.pt").exists()
         assert_learned(out / mode, out / "data")
+        init = json.loads((out / mode / "provenance.json").read_text())["runs"][0]["init"]
+        # every tensor of the base mono model fits TLNet too (the fusion adds no parameter)
+        assert init["checkpoint"] == str(out / "base" / "final.pt") and init["copied"] == init["of"] > 0
     # the stereo model once more with the depth alignment: each of its detections is one of the
     # stereo model's, slid along the left ray (its bottom centre projects to the same left pixel),
-    # perhaps turned, with its size and a score at most the square root of its score there
-    # (rescored by the geometric mean with the alignment's contrast, which is at most 1)
+    # perhaps turned, with its size and a score at most its score there to the power 1 - w
+    # (rescored by a weighted geometric mean with the alignment's contrast, which is at most 1)
     assert "| stereo_align |" in report and "| stereo_align |" in printed
     align = json.loads((out / "stereo_align" / "eval.json").read_text())
     assert align["meta"]["frames"] == 3
@@ -101,7 +105,8 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         uv_p, uv_m = project_points(plain.boxes[:, :3], P2), project_points(moved.boxes[:, :3], P2)
         for b, uv, score in zip(moved.boxes, uv_m, moved.score):
             same = (np.abs(plain.boxes[:, 3:6] - b[3:6]).max(1) < 0.011) & (np.abs(uv_p - uv).max(1) < 2.0)
-            assert same.any() and score <= np.sqrt(plain.score[same].max()) + 1e-4, (fid, b)
+            w = make_config("demo").model.align.rescore_weight
+            assert same.any() and score <= plain.score[same].max() ** (1 - w) + 1e-4, (fid, b)
     pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
     assert any(p.endswith("_stereo_align.png") for p in pictures)
     assert any(p.endswith("_stereo.png") for p in pictures) and any(p.endswith("_mono.png") for p in pictures)

@@ -62,10 +62,13 @@ class AlignConfig:
     # turns only where that lowers the photometric cost by yaw_gain (a fraction)
     yaws: int = 8
     yaw_gain: float = 0.1
-    # each aligned box's score becomes sqrt(score * contrast), its alignment contrast being
-    # how clearly the right image confirms the box at some depth (0 where it cannot), so that
-    # boxes stereo cannot confirm rank lower
+    # each aligned box's score becomes score^(1 - w) * contrast^w (w: rescore_weight), its
+    # alignment contrast being how clearly the right image confirms the box at some depth (0
+    # where it cannot), so that boxes stereo cannot confirm rank lower. On four demo models 0.25
+    # scored +3.2 AP_3D@0.3 and +2.1 AP_2D@0.7 over the geometric mean (0.5, before), AP_3D@0.5
+    # within the seeds' spread (docs/results.md, "Rescoring after the alignment")
     rescore: bool = True
+    rescore_weight: float = 0.25
     # BEV NMS once more after the alignment (per class, at this IoU; 1: none): two detections of
     # one car found at different depths can meet where the car is
     nms_iou: float = 0.5
@@ -269,8 +272,8 @@ def _cpu() -> Config:
     t.weight_decay = 1e-5
     t.checkpoint_every = 500
     t.val_frames = 100
-    # 1,000 synthetic frames seen a few times each: mirrored frames halve the overfitting
-    # (the official code meant to flip too; docs/results.md, "Flat roads (`synth2k`)")
+    # 1,000 synthetic frames seen a few times each: mirrored frames double their variety (the
+    # official code meant to flip too; every `cpu` figure of docs/results.md is with it)
     t.flip = 0.5
     return c
 
@@ -593,6 +596,7 @@ MODEL_RULES = {
     "align.yaws": _integer(0, " (0: the heading is kept)"),
     "align.yaw_gain": _between(0, 1),
     "align.rescore": _FLAG,
+    "align.rescore_weight": _between(0, 1),
     "align.nms_iou": _IOU,
     "align.vote_iou": _IOU,
     "align.surface": _FLAG,

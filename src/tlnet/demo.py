@@ -3,7 +3,10 @@
 Everything lands in one folder (default ``runs/demo``)::
 
     data/                 the synthetic dataset (KITTI layout)
-    mono/, stereo/        training runs (final.pt), val results, eval.json
+    plan.json             the schedule: measured on this machine, or replayed (--iterations)
+    base/                 the first training: a mono model (final.pt)
+    mono/, stereo/        mono and TLNet, each continued from base's weights (final.pt), val
+                          results, eval.json
     stereo_align/         the stereo model's val results and eval.json with the stereo depth
                           alignment on (tlnet.model.alignment; beyond the paper, no training)
     report.md             paper-style tables, curves and pictures
@@ -28,6 +31,16 @@ MODES = ("mono", "stereo")
 ROWS = {"mono": ("mono", ()), "stereo": ("stereo", ()),
         "stereo_align": ("stereo", ("model.stereo_align=true",))}
 PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
+# The trainings: a mono model first (`base`, the preset's staged schedule), then mono and TLNet
+# each continue from its weights (`tlnet train --init`) for FINE_SHARE times its iterations,
+# in FINE_PROPORTIONS (no objectness-only stage: the objectness reads the left image alone in
+# both). The two rows then differ only in what the second image adds. Over three seeds each,
+# against both trained from scratch in the same time this lifts the aligned row's AP_3D@0.3 by
+# 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5 by 6
+# (docs/results.md, "The demo").
+FINE_SHARE = 1.0
+FINE_PROPORTIONS = (0, 1, 4, 1)
+TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
 from .evaluation.report import paper_tables
 
 
@@ -36,10 +49,11 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     """Run the whole demo; returns {"results": {mode: eval dict}, "seconds": ..., "report": path,
     "plan": the schedule plan or None}.
 
-    The schedule: an explicit ``train.stage_iters`` override as it is; else ``iterations``
-    per model in the ``demo`` preset's stage proportions; else the plan OUT/plan.json holds
-    (a resumed demo); else, with ``minutes``, one sized on this machine so that the whole
-    demo ends within them (:func:`plan_schedule`); else the preset's own."""
+    The schedule: an explicit ``train.stage_iters`` override as it is, for mono and stereo
+    from scratch; else ``iterations`` of the base model and the runs continued from it
+    (:func:`stage_plan`); else the plan OUT/plan.json holds (a resumed demo); else, with
+    ``minutes``, one sized on this machine so that the whole demo ends within them
+    (:func:`plan_schedule`); else the preset's own, from scratch."""
     from .data.synth import generate_dataset
 
     t0 = time.time()
@@ -79,25 +93,41 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
     elif iterations is not None or minutes is not None:
         proportions = make_config("demo").train.stage_iters
         if iterations is not None:
-            stages = budget.split_schedule(iterations, proportions)
-            plan = {"iterations": iterations, "stage_iters": {m: stages for m in MODES}}
+            plan = {"iterations": iterations, "stage_iters": stage_plan(iterations, proportions)}
         else:
             plan = plan_schedule(out, data, seed, overrides, minutes, t0)
         budget.write_plan(out / "plan.json", plan)
     else:
         return None
-    for line in plan.get("lines") or [f"{m}: {sum(s):,} iterations ({','.join(map(str, s))})"
-                                      for m, s in plan["stage_iters"].items()]:
+    for line in plan_lines(plan):
         print(f"demo plan: {line}", flush=True)
     return plan
+
+
+def plan_lines(plan: dict) -> list:
+    """What a plan trains, one line a run, e.g. 'stereo: 434 iterations (0,72,290,72) at
+    3.5 it/s, from base'."""
+    lines = plan.get("lines") or [f"{m}: {sum(s):,} iterations ({','.join(map(str, s))})"
+                                  for m, s in plan["stage_iters"].items()]
+    warm = "base" in plan["stage_iters"]
+    return [line + (", from base" if warm and not line.startswith("base") else "") for line in lines]
+
+
+def stage_plan(iterations: int, proportions) -> dict:
+    """{run: stage_iters} of a demo whose base mono model trains ``iterations`` in
+    ``proportions``, and whose mono and TLNet runs, started from it, :data:`FINE_SHARE` times
+    as many (at least :data:`tlnet.budget.MIN_ITERATIONS`) in :data:`FINE_PROPORTIONS`."""
+    from . import budget
+
+    fine = budget.split_schedule(max(budget.MIN_ITERATIONS, round(FINE_SHARE * iterations)), FINE_PROPORTIONS)
+    return {"base": budget.split_schedule(iterations, proportions), "mono": fine, "stereo": fine}
 
 
 def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t0: float) -> dict:
     """A schedule that ends the whole demo within ``minutes`` of ``t0`` on this machine: each
     mode's training steps (:func:`tlnet.budget.probe_seconds`) and each row's inference
-    (:func:`tlnet.budget.probe_inference_seconds`) are measured, the time left after the
-    inference, the pictures and a margin goes to training, and both models train the same
-    number of iterations in the ``demo`` preset's stage proportions."""
+    (:func:`tlnet.budget.probe_inference_seconds`) are measured, and the time left after the
+    inference, the pictures and a margin goes to the trainings of :func:`stage_plan`."""
     from . import budget
     from .config import make_config
     from .data.kitti import read_split
@@ -112,12 +142,15 @@ def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t
     rest = sum(per_frame.values()) * (n_val + 3) + 20.0
     left = minutes * 60.0 - (time.time() - t0) - rest
     budget_s = 0.95 * left  # what the probes do not see (loading, checkpoints) takes the rest
-    per_iteration = [budget.seconds_per_iteration(stage_seconds[m], proportions) for m in MODES]
-    total = budget.plan_total(budget_s, per_iteration)
-    stages = budget.split_schedule(total, proportions)
-    return {"minutes": minutes, "stage_iters": {m: stages for m in MODES}, "stage_seconds": stage_seconds,
+    shares = {"base": (1.0, proportions), "mono": (FINE_SHARE, FINE_PROPORTIONS),
+              "stereo": (FINE_SHARE, FINE_PROPORTIONS)}
+    # seconds of the demo's trainings per iteration of the base model
+    per_iteration = [share * budget.seconds_per_iteration(stage_seconds[TRAININGS[r]], props)
+                     for r, (share, props) in shares.items()]
+    stages = stage_plan(budget.plan_total(budget_s, per_iteration), proportions)
+    return {"minutes": minutes, "stage_iters": stages, "stage_seconds": stage_seconds,
             "inference_seconds_per_frame": per_frame,
-            "lines": [budget.plan_line(m, stages, stage_seconds[m], proportions) for m in MODES]}
+            "lines": [budget.plan_line(r, stages[r], stage_seconds[TRAININGS[r]], shares[r][1]) for r in TRAININGS]}
 
 
 def _clear_out(out: Path, force: bool) -> None:
@@ -131,27 +164,31 @@ def _clear_out(out: Path, force: bool) -> None:
 
 def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict, seed: int = 0,
                   plan: dict | None = None) -> None:
-    """Train (or finish training) each mode's model into OUT/MODE/final.pt, with
-    ``train.seed`` = the demo's ``seed`` (so that a demo's seeds 0, 1, 2 are three seeds of
-    data and training alike; an explicit ``--set train.seed`` wins); adds the seconds of each
-    training done to ``timing``. ``plan``: the schedule of each mode (:func:`_schedule`),
-    also written to OUT/MODE/plan.json."""
+    """Train (or finish training) each run into OUT/RUN/final.pt, with ``train.seed`` = the
+    demo's ``seed`` (so that a demo's seeds 0, 1, 2 are three seeds of data and training
+    alike; an explicit ``--set train.seed`` wins); adds the seconds of each training done to
+    ``timing``. ``plan``: the schedule of each run (:func:`_schedule`), also written to
+    OUT/RUN/plan.json. A plan with a ``base`` run trains it first and starts mono and TLNet
+    from its weights (:data:`TRAININGS`); one without (recorded before, or None under an
+    explicit ``train.stage_iters``) trains mono and TLNet from scratch."""
     from . import budget
     from .config import make_config
     from .training import train
 
-    for mode in MODES:
-        run_dir = out / mode
-        ckpt = run_dir / "final.pt"
-        if not ckpt.exists():
+    runs = [r for r in TRAININGS if plan is not None and r in plan["stage_iters"]] or list(MODES)
+    for run in runs:
+        mode, run_dir = TRAININGS[run], out / run
+        if not (run_dir / "final.pt").exists():
             t = time.time()
-            planned = [] if plan is None else [f"train.stage_iters={','.join(map(str, plan['stage_iters'][mode]))}"]
+            planned = [] if plan is None else [f"train.stage_iters={','.join(map(str, plan['stage_iters'][run]))}"]
             cfg = make_config("demo", [f"train.seed={seed}", *overrides, *planned], mode=mode)
             if plan is not None:
                 run_dir.mkdir(parents=True, exist_ok=True)
-                budget.write_plan(run_dir / "plan.json", {**plan, "stage_iters": {mode: plan["stage_iters"][mode]}})
-            train(cfg, data, "train", run_dir, resume=(run_dir / "last.pt").exists(), progress=progress)
-            timing[f"train_{mode}_s"] = round(time.time() - t, 1)
+                budget.write_plan(run_dir / "plan.json", {**plan, "stage_iters": {run: plan["stage_iters"][run]}})
+            resume = (run_dir / "last.pt").exists()
+            init = out / "base" / "final.pt" if "base" in runs and run != "base" and not resume else None
+            train(cfg, data, "train", run_dir, resume=resume, progress=progress, init=init)
+            timing[f"train_{run}_s"] = round(time.time() - t, 1)
 
 
 def _evaluate_rows(out: Path, data: Path, progress: bool, timing: dict) -> dict:
@@ -246,10 +283,12 @@ def _report_lines(out: Path, frames: int, seed: int, results: dict, pictures: li
     schedule = []
     if plan is not None:
         how = (f"sized to end the demo within {plan['minutes']:g} minutes on this machine" if "minutes" in plan
-               else f"{plan['iterations']} iterations a model, as asked")
+               else f"{plan['iterations']} iterations of the first model, as asked")
+        warm = (" A mono model is trained first (`base/`); mono and stereo then each continue from its "
+                "weights for the same iterations, so that the rows differ only in the second image."
+                if "base" in plan["stage_iters"] else "")
         schedule = [f"Schedule ({how}; recorded in plan.json, replayed by `tlnet demo --iterations N`): "
-                    + "; ".join(plan.get("lines") or [f"{m}: {sum(s)} iterations" for m, s in
-                                                       plan["stage_iters"].items()]) + ".", ""]
+                    + "; ".join(plan_lines(plan)) + "." + warm, ""]
     lines = ["# tlnet demo report", "",
              f"Synthetic scenes: {frames} frames (seed {seed}), half for training and half for evaluation; "
              "`demo` preset (416x128 input, short staged schedule); evaluation on the val half, Car, "

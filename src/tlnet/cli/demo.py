@@ -11,13 +11,13 @@ def register(sub) -> None:
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
     p.add_argument("--frames", type=int, default=240, help="synthetic frames, half train / half val (default: 240)")
     p.add_argument("--seed", type=int, default=0,
-                   help="seeds the synthetic scenes and both trainings (default 0): seeds 0, 1, 2 are three seeds")
+                   help="seeds the synthetic scenes and the trainings (default 0): seeds 0, 1, 2 are three seeds")
     p.add_argument("--minutes", type=float, default=10.0,
                    help="size the schedule so that the whole demo ends within this many minutes on this machine "
                         "(default 10; its steps are measured first); a resumed demo keeps its plan (OUT/plan.json)")
     p.add_argument("--iterations", type=int, default=None,
-                   help="train each model this many iterations (the preset's stage proportions) instead: replays "
-                        "a recorded plan exactly on any machine")
+                   help="train the first (base) mono model this many iterations instead, and mono and stereo as "
+                        "many again from it: replays a recorded plan exactly on any machine")
     p.add_argument("--force", action="store_true", help="delete OUT and start over")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override the demo preset, e.g. --set train.stage_iters=50,50,100,20")

@@ -48,14 +48,14 @@ fraction (``yaw_gain``), so a detector whose headings are right keeps them (meas
 benchmarks/stereo_align.py; docs/results.md, "Each part").
 
 In the detector (:meth:`tlnet.model.detector.TLNet.align`, after the refinement's NMS) each
-box's score then becomes the geometric mean of itself and its contrast, sqrt(score *
-contrast) (``model.align.rescore``), which lies between the two: a box the right image
-confirms clearly at some depth keeps much of its score (a weak one can even rise), one it
-cannot confirm (background, a box without texture or off the right image) ranks lower. (The ranking, and so the AP, is that of the product; the square
-root keeps the scores on a score's scale, so that pictures drawn above a score still show
-the boxes.) Boxes that meet after the move
-(two detections of one car found at different depths) go through a BEV NMS once more
-(``model.align.nms_iou``).
+box's score then becomes a weighted geometric mean of itself and its contrast, score^(1 - w) *
+contrast^w (``model.align.rescore``, w = ``model.align.rescore_weight``, 0.25), which lies
+between the two: a box the right image confirms clearly at some depth keeps much of its score
+(a weak one can even rise), one it cannot confirm (background, a box without texture or off
+the right image) ranks lower. A higher weight ranks more by the contrast, which pays in 3D up
+to about 0.25 and costs 2D precision beyond it (docs/results.md, "Rescoring after the
+alignment"). Boxes that meet after the move (two detections of one car found at different
+depths) go through a BEV NMS once more (``model.align.nms_iou``) and a vote.
 
 Pixels: the images are the network's inputs (resized, mean-subtracted), so the projections
 are scaled to input pixels with pixel centres kept: ``u_in = (u + 0.5) * sx - 0.5``, the

@@ -48,7 +48,7 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images, t
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import depth_jitter, refine_targets, rpn_targets, sample, sample_rpn
-from .postprocess import after_alignment, class_rows, nms_topk, proposals, refined_boxes, select
+from .postprocess import after_alignment, class_rows, nms_topk, proposals, refined_boxes, rescore, select
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -530,10 +530,7 @@ class TLNet(nn.Module):
                 aligned = self.align(boxes, inp, labels)
                 boxes = aligned.boxes
                 if cfg.align.rescore:
-                    # the geometric mean of score and contrast: ranked as their product, but on a
-                    # score's scale (the product of two fractions would fall below any drawing
-                    # threshold); order kept among boxes without a usable curve (contrast 0)
-                    scores = np.sqrt(scores * np.maximum(aligned.contrast, 1e-3))
+                    scores = rescore(scores, aligned.contrast, cfg.align.rescore_weight)
                 order, kept = after_alignment(boxes, scores, labels, cfg.align.nms_iou, cfg.align.vote_iou)
                 boxes, scores, labels = kept, scores[order], labels[order]
         return {"boxes": boxes, "scores": scores, "labels": labels, "objectness": prob, "num_anchors": len(anchors),

@@ -151,6 +151,14 @@ def class_vote(kept: np.ndarray, kept_labels: np.ndarray, boxes: np.ndarray, sco
     return out
 
 
+def rescore(scores: np.ndarray, contrast: np.ndarray, weight: float) -> np.ndarray:
+    """Scores (N,) after the stereo depth alignment: score^(1 - weight) * contrast^weight, a
+    weighted geometric mean, so on a score's scale (a product of two fractions would fall below
+    any drawing threshold). Contrast is floored at 1e-3: the order is kept among boxes without a
+    usable cost curve (contrast 0)."""
+    return np.asarray(scores, np.float64) ** (1.0 - weight) * np.maximum(contrast, 1e-3) ** weight
+
+
 def after_alignment(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, nms_iou: float,
                     vote_iou: float) -> tuple:
     """What follows the stereo depth alignment of (N, 7) boxes (scores and classes (N,)): BEV NMS
