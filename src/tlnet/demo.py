@@ -24,6 +24,7 @@ from pathlib import Path
 
 from .atomic import atomic_write_text
 from .errors import TLNetError
+from .evaluation.report import paper_tables
 
 MODES = ("mono", "stereo")
 # evaluated rows: each mode's own model, and the stereo model once more with the stereo depth
@@ -41,7 +42,6 @@ PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 FINE_SHARE = 1.0
 FINE_PROPORTIONS = (0, 1, 4, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
-from .evaluation.report import paper_tables
 
 
 def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,

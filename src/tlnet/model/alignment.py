@@ -52,9 +52,9 @@ box's score then becomes a weighted geometric mean of itself and its contrast, s
 contrast^w (``model.align.rescore``, w = ``model.align.rescore_weight``, 0.25), which lies
 between the two: a box the right image confirms clearly at some depth keeps much of its score
 (a weak one can even rise), one it cannot confirm (background, a box without texture or off
-the right image) ranks lower. A higher weight ranks more by the contrast, which pays in 3D up
-to about 0.25 and costs 2D precision beyond it (docs/results.md, "Rescoring after the
-alignment"). Boxes that meet after the move (two detections of one car found at different
+the right image) ranks lower. A higher weight ranks more by the contrast: on four demo models
+0.25 scored best at AP_3D@0.3 and kept AP_2D@0.7, where 0.5 lost 2 of it (docs/results.md,
+"Rescoring after the alignment"). Boxes that meet after the move (two detections of one car found at different
 depths) go through a BEV NMS once more (``model.align.nms_iou``) and a vote.
 
 Pixels: the images are the network's inputs (resized, mean-subtracted), so the projections
