@@ -444,3 +444,43 @@ def test_object_counts_are_checked_and_recorded(tmp_path, capsys):
     assert "mean objects per frame Pedestrian 2.1, Cyclist 0.9" in capsys.readouterr().out
     assert cli_main(["synth", "--out", str(tmp_path / "cli2"), "--frames", "1", "--count", "Pedestrian"]) != 0
     assert "--count takes TYPE=MEAN" in capsys.readouterr().err
+
+
+def test_scenes_render_through_a_users_rig(tmp_path, capsys):
+    from tlnet.data.kitti import format_calib
+
+    # a narrower rig than KITTI's: another focal length, image size, baseline and camera height
+    f, w, h, baseline = 300.0, 320, 180, 0.12
+    P2 = np.array([[f, 0, 160.0, 0], [0, f, 90.0, 0], [0, 0, 1, 0]])
+    P3 = P2.copy()
+    P3[0, 3] = -f * baseline
+    (tmp_path / "rig.txt").write_text(format_calib({"P0": P2, "P1": P3, "P2": P2, "P3": P3}))
+    out = tmp_path / "ds"
+    # without a recorded size the rig's image size must be given
+    assert cli_main(["synth", "--out", str(out), "--frames", "3", "--calib", str(tmp_path / "rig.txt")]) == 2
+    assert "pass --width and --height" in capsys.readouterr().err and not out.exists()
+    assert cli_main(["synth", "--out", str(out), "--frames", "3", "--calib", str(tmp_path / "rig.txt"),
+                     "--width", str(w), "--height", str(h), "--camera-height", "1.2", "--workers", "1",
+                     "--no-progress"]) == 0
+    capsys.readouterr()
+    ds = KittiDataset(out, "trainval", stereo=True)
+    heights = []
+    for i in range(len(ds)):
+        fr = ds[i]
+        assert fr.left.shape == (h, w, 3)
+        np.testing.assert_allclose(fr.P2, P2)
+        np.testing.assert_allclose(fr.P3, P3)
+        heights.append(fr.plane[3])
+        objects = fr.labels.select(np.array([t != "DontCare" for t in fr.labels.types], bool))
+        if len(objects):  # the labels are the rig's projections of the boxes (the files' cm and 0.01 px)
+            box2d, _ = project_box3d_to_2d(objects.boxes, P2, (w, h))
+            np.testing.assert_allclose(objects.box2d, box2d, atol=1.0)
+    # the rig's 1.2 m, with the generator's spread (0.04 m) and the planes' KITTI-like error (0.095 m)
+    assert abs(np.mean(heights) - 1.2) < 0.25
+    import json
+
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["rig"]["camera_height"] == 1.2 and stats["baseline"] == pytest.approx(baseline)
+    with pytest.raises(TLNetError, match="not to the right"):
+        generate_dataset(tmp_path / "bad", 1, width=w, height=h, progress=False,
+                         rig={"P2": P3, "P3": P2, "camera_height": 1.2})

@@ -36,3 +36,27 @@ def test_detect_without_model_says_how_to_get_one(tmp_path, monkeypatch, capsys)
     assert main(["detect", "--left", str(img), "--calib", str(calib)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("tlnet detect: error: no --checkpoint given") and "tlnet demo" in err and "\n" not in err
+
+
+def test_video_frame_draws_boxes_in_the_image_and_the_birds_eye_view_only():
+    from tlnet.viz import PRED_COLOUR, detection_frame
+
+    h, w = 375, 1242
+    left = np.zeros((h, w, 3), np.uint8)
+    car = np.array([[2.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.3]])
+    aside = np.array([[-60.0, 1.65, 20.0, 1.5, 1.6, 3.9, 0.0]])  # far outside the view and the BEV
+    frame = detection_frame(left, P2_KITTI, np.concatenate([car, aside]), [0.9, 0.8])
+    side = h - 1  # even
+    assert frame.shape == (side, w + side + (w + side) % 2, 3)
+    orange = np.all(frame == np.array(Image.new("RGB", (1, 1), PRED_COLOUR).getpixel((0, 0))), axis=2)
+    cols = np.flatnonzero(orange.any(axis=0))
+    (u1, u2), (v1, v2) = [(np.nanmin(c), np.nanmax(c)) for c in zip(*[p for seg in box_edges_2d(car, P2_KITTI)
+                                                                      for p in seg])]
+    in_image = cols[cols < w]
+    assert u1 - 3 <= in_image.min() and in_image.max() <= u2 + 3  # only the car's projection
+    # in the bird's-eye view (60 m tall, the camera at the bottom centre) the car sits 20 m up, 2 m right
+    bev = orange[:, w:]
+    rows, bcols = np.nonzero(bev)
+    scale = side / 60.0
+    assert abs(np.median(rows) - (side - 1 - 20 * scale)) < 3 * scale
+    assert abs(np.median(bcols) - (side / 2 + 2 * scale)) < 3 * scale

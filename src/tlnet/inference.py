@@ -94,13 +94,22 @@ def predict_dataset(model, ds: KittiDataset, progress: bool = True):
 
 
 def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "auto", progress: bool = True,
-                  overwrite: bool = False, overrides=()) -> dict:
+                  overwrite: bool = False, overrides=(), onnx_model=None) -> dict:
     """Write one KITTI result file per frame of the split (empty when nothing is detected).
 
-    Result files already in ``out_dir`` for frames of the split are never replaced
-    unless ``overwrite`` is set: the call fails first, naming one of them.
+    ``onnx_model``: an export folder of :mod:`tlnet.export`, run with onnxruntime instead of
+    the checkpoint (``checkpoint`` is then ignored). Result files already in ``out_dir`` for
+    frames of the split are never replaced unless ``overwrite`` is set: the call fails
+    first, naming one of them.
     """
-    model, cfg = load_model(checkpoint, device, overrides)
+    if onnx_model is not None:
+        from .export import load_onnx_model, read_export
+
+        check_inference_overrides(overrides)
+        checkpoint = read_export(onnx_model)[0]["checkpoint"]  # the run the export came from
+        model, cfg = load_onnx_model(onnx_model, overrides)
+    else:
+        model, cfg = load_model(checkpoint, device, overrides)
     ds = KittiDataset(data_root, split, stereo=cfg.model.mode == "stereo", with_labels=False)
     out = Path(out_dir)
     if not overwrite and out.is_dir():
@@ -124,6 +133,8 @@ def run_inference(checkpoint, data_root, split: str, out_dir, device: str = "aut
 
     atomic_write_text(out / "inference.json", json.dumps({
         "checkpoint": os.fspath(Path(checkpoint).resolve()), "data": os.fspath(Path(data_root).resolve()),
+        "runtime": "torch" if onnx_model is None else "onnx",
+        **({} if onnx_model is None else {"onnx_model": os.fspath(Path(onnx_model).resolve())}),
         "split": split, "frames": len(ds), "detections": n_det, "seconds": round(seconds, 2),
         "overrides": list(overrides), "provenance": provenance.collect(model.device, model.precision)}, indent=2) + "\n")
     return {"frames": len(ds), "detections": n_det, "seconds": seconds, "seconds_per_frame": seconds / max(len(ds), 1),

@@ -154,3 +154,59 @@ def save_coherence_figure(path, model, inp, channels: int = 6) -> dict:
     finally:
         plt.close(fig)
     return {"scores": s, "box": box[0], "channels": pick}
+
+
+def detection_frame(left: np.ndarray, P2: np.ndarray, boxes: np.ndarray, scores=None, title: str = "",
+                    bev_depth: float = 60.0, gt=None) -> np.ndarray:
+    """One video frame (H, W + H, 3) uint8: the left image with the predicted 3D boxes
+    (and the ground truth ``gt``, green) projected by P2, and beside it a square bird's-eye
+    view (x across, z up; 10 m grid, the camera's field of view dashed). Drawn with Pillow: a frame of a sequence costs a few
+    milliseconds, where :func:`save_detection_figure`'s matplotlib takes a large part of a
+    second. Height and width are even (H.264 needs them)."""
+    from PIL import Image, ImageDraw
+
+    h, w = left.shape[:2]
+    side = h - h % 2
+    canvas = Image.new("RGB", (w + side + (w + side) % 2, side), (255, 255, 255))
+    canvas.paste(Image.fromarray(np.ascontiguousarray(left[:side])), (0, 0))
+    draw = ImageDraw.Draw(canvas)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    gt = np.zeros((0, 7)) if gt is None else np.asarray(gt, dtype=np.float64).reshape(-1, 7)
+    for group, colour in ((gt, GT_COLOUR), (boxes, PRED_COLOUR)):
+        for (u0, v0), (u1, v1) in box_edges_2d(group, P2):
+            if np.isfinite([u0, v0, u1, v1]).all() and max(abs(u0), abs(u1), abs(v0), abs(v1)) < 1e5:
+                draw.line([(u0, v0), (u1, v1)], fill=colour, width=2)
+    if scores is not None:
+        for box, s in zip(boxes, scores):
+            uv = project_points(box[None, :3] - [[0, box[3], 0]], P2)[0]
+            if np.isfinite(uv).all() and 0 <= uv[0] < w and 0 <= uv[1] < side:
+                draw.text((uv[0], uv[1] - 12), f"{s:.2f}", fill=PRED_COLOUR)
+    if title:
+        draw.text((6, 4), title, fill=(255, 255, 255))
+    # bird's-eye view on its own canvas (lines leaving it are clipped, not drawn over the image):
+    # the camera at the bottom centre, bev_depth metres to the top
+    bev = Image.new("RGB", (canvas.width - w, side), (255, 255, 255))
+    draw = ImageDraw.Draw(bev)
+    scale = side / bev_depth
+    ox, oy = side / 2, side - 1
+
+    def to_px(x, z):
+        return ox + x * scale, oy - z * scale
+
+    for z in np.arange(10.0, bev_depth, 10.0):
+        draw.line([to_px(-bev_depth / 2, z), to_px(bev_depth / 2, z)], fill=(225, 225, 225))
+    f, cx = P2[0, 0], P2[0, 2]
+    for u in (0, w):
+        x_end = (u - cx) / f * bev_depth
+        for t in np.arange(0.0, 1.0, 0.04):  # dashes
+            draw.line([to_px(x_end * t, bev_depth * t), to_px(x_end * (t + 0.02), bev_depth * (t + 0.02))],
+                      fill=(150, 150, 150))
+    for group, colour in ((gt, GT_COLOUR), (boxes, PRED_COLOUR)):
+        for fp in bev_corners(group):
+            loop = [to_px(x, z) for x, z in np.vstack([fp, fp[:1]])]
+            draw.line(loop, fill=colour, width=2)
+            front = fp[:2].mean(axis=0)
+            draw.line([to_px(*fp.mean(axis=0)), to_px(*front)], fill=colour, width=2)
+    draw.line([(0, 0), (0, side)], fill=(0, 0, 0))
+    canvas.paste(bev, (w, 0))
+    return np.asarray(canvas)

@@ -15,8 +15,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--val-fraction", type=float, default=0.5,
                    help="fraction of frames (the last ones) in val.txt (default 0.5)")
-    p.add_argument("--width", type=int, default=1242, help="image width (default 1242, KITTI)")
-    p.add_argument("--height", type=int, default=375, help="image height (default 375, KITTI)")
+    p.add_argument("--width", type=int, default=None, help="image width (default 1242, KITTI)")
+    p.add_argument("--height", type=int, default=None, help="image height (default 375, KITTI)")
     p.add_argument("--road-grade", type=float, default=None,
                    help="std of the grade change where the road bends ahead (rise per metre; default 0.0035, "
                         "measured on KITTI): the planes file stays the near road, as KITTI's, so ground contact "
@@ -34,6 +34,12 @@ def register(sub) -> None:
                    help="mean objects of TYPE per frame (Poisson), replacing its KITTI-like default (Car 5, Van 0.4, "
                         "Pedestrian 0.7, Cyclist 0.3, Misc 0.4); repeatable, e.g. --count Pedestrian=2.1 "
                         "--count Cyclist=0.9 for more small-class examples")
+    p.add_argument("--calib", default=None,
+                   help="render through this rectified rig instead of KITTI's cameras: a KITTI calib file (P2, "
+                        "P3), e.g. from tlnet calib; the image size comes from the rig's maps beside it "
+                        "(tlnet calib writes them) unless --width and --height are given")
+    p.add_argument("--camera-height", type=float, default=None, metavar="H",
+                   help="with --calib: the rig's camera height above the road (metres, default KITTI's 1.65)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a non-empty --out (removes only files this command writes)")
@@ -59,14 +65,37 @@ def run(args) -> int:
     from ..data.synth.camera import KITTI_BASELINE
     from ..data.synth.scene import KITTI_PLANE_ERROR, KITTI_ROAD_GRADE
 
+    from ..errors import TLNetError
+
     counts = parse_counts(args.count)
+    rig = None
+    width, height = args.width, args.height
+    if args.calib:
+        from ..data.kitti import read_calib
+        from ..data.rig import read_rig_size
+
+        calib = read_calib(args.calib)
+        if args.baseline is not None:
+            raise TLNetError("--calib gives the rig's own baseline: leave out --baseline")
+        if width is None or height is None:
+            size = read_rig_size(args.calib)
+            if size is None:
+                raise TLNetError("no image size for this rig: pass --width and --height (tlnet calib records it "
+                                 "beside the calib file it writes)", args.calib)
+            width, height = (size[0] if width is None else width), (size[1] if height is None else height)
+        rig = {"P2": calib.P2, "P3": calib.P3, "camera_height": 1.65 if args.camera_height is None
+               else args.camera_height}
+    elif args.camera_height is not None:
+        raise TLNetError("--camera-height goes with --calib (the rig it belongs to)")
+    width = 1242 if width is None else width
+    height = 375 if height is None else height
     stats = generate_dataset(args.out, args.frames, seed=args.seed, val_fraction=args.val_fraction,
-                             width=args.width, height=args.height, workers=args.workers, force=args.force,
+                             width=width, height=height, workers=args.workers, force=args.force,
                              progress=not args.no_progress,
                              road_grade=KITTI_ROAD_GRADE if args.road_grade is None else args.road_grade,
                              baseline=KITTI_BASELINE if args.baseline is None else args.baseline,
                              plane_error=KITTI_PLANE_ERROR if args.plane_error is None else args.plane_error,
-                             plane_tilt_error=args.plane_tilt_error, counts=counts)
+                             plane_tilt_error=args.plane_tilt_error, counts=counts, rig=rig)
     print(format_stats(stats))
     print(f"wrote {args.out} (stats.json, contact_sheet.png)")
     return 0

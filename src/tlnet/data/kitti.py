@@ -225,14 +225,18 @@ def write_labels(path, objects: Objects) -> None:
 
 _CALIB_SHAPES = {"P0": (3, 4), "P1": (3, 4), "P2": (3, 4), "P3": (3, 4), "R0_rect": (3, 3),
                  "Tr_velo_to_cam": (3, 4), "Tr_imu_to_velo": (3, 4)}
-_CALIB_ALIASES = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_velo": "Tr_imu_to_velo"}
+_CALIB_ALIASES = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam", "Tr_imu_velo": "Tr_imu_to_velo",
+                  # KITTI raw's calib_cam_to_cam.txt: the rectified projections of cameras 0-3, and
+                  # the rotation into rectified camera 0 (its other keys are skipped)
+                  "P_rect_00": "P0", "P_rect_01": "P1", "P_rect_02": "P2", "P_rect_03": "P3", "R_rect_00": "R0_rect"}
 
 
 def read_calib(path) -> Calib:
     """Read a KITTI object calibration file, parsing lines by key (``KEY: v1 v2 ...``).
 
     Known keys: P0..P3 (12 values), R0_rect (9), Tr_velo_to_cam (12), Tr_imu_to_velo
-    (12); unknown keys are ignored. P2 is required; P3 is checked when used
+    (12); unknown keys are ignored. KITTI raw's ``calib_cam_to_cam.txt`` reads too: its
+    P_rect_02 / P_rect_03 are P2 / P3 and R_rect_00 is R0_rect. P2 is required; P3 is checked when used
     (:attr:`Calib.P3`), since mono needs only P2.
     """
     mats = {}

@@ -65,11 +65,27 @@ def grow_rois(rois: torch.Tensor, factor: float) -> torch.Tensor:
 
 
 class TLNet(nn.Module):
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, networks: bool = True):
+        """``networks=False`` builds everything but the CNN and the heads: the geometry, anchors
+        and decoding around networks that run elsewhere (:class:`tlnet.export.OnnxTLNet`)."""
         super().__init__()
         self.cfg = cfg
         self.stereo = cfg.mode == "stereo"
         self.views = 2 if self.stereo else 1  # images per frame
+        if networks:
+            self._build_networks(cfg)
+        # one ground grid per class (Pedestrian and Cyclist may use a finer stride)
+        self.grids = [anchor_grid(class_stride(cfg, c), cfg.anchor_depth, cfg.anchor_lateral) for c in cfg.classes]
+        self.grid = self.grids[0]
+        # projected pixels map into the input with their centres kept (tlnet.model.inputs.
+        # to_input_coords); a checkpoint of format 1 sets it False (tlnet.checkpoint.FORMATS)
+        self.pixel_centres = True
+        self.precision = "fp32"  # set_precision changes it; weights stay float32 whatever it is
+        self.channels_last = False
+        self.timer = None  # a tlnet.timing.PartTimer: time each part of a step (benchmarks)
+        self._pools = OrderedDict()  # anchor pools of recent (camera, plane) keys
+
+    def _build_networks(self, cfg: ModelConfig) -> None:
         self.backbone = VGGPyramid(cfg.widths, cfg.convs_per_block, cfg.batchnorm, cfg.pyramid_channels,
                                    images_per_frame=self.views)
         # paper: a plain 1x1 conv on pool5 to 2 channels (background, object)
@@ -85,16 +101,6 @@ class TLNet(nn.Module):
         for m in (self.objectness, self.bottleneck[0]):
             nn.init.xavier_uniform_(m.weight)
             nn.init.zeros_(m.bias)
-        # one ground grid per class (Pedestrian and Cyclist may use a finer stride)
-        self.grids = [anchor_grid(class_stride(cfg, c), cfg.anchor_depth, cfg.anchor_lateral) for c in cfg.classes]
-        self.grid = self.grids[0]
-        # projected pixels map into the input with their centres kept (tlnet.model.inputs.
-        # to_input_coords); a checkpoint of format 1 sets it False (tlnet.checkpoint.FORMATS)
-        self.pixel_centres = True
-        self.precision = "fp32"  # set_precision changes it; weights stay float32 whatever it is
-        self.channels_last = False
-        self.timer = None  # a tlnet.timing.PartTimer: time each part of a step (benchmarks)
-        self._pools = OrderedDict()  # anchor pools of recent (camera, plane) keys
 
     def set_precision(self, precision: str = "fp32", channels_last: bool = True, notice: bool = True) -> str:
         """Run the network in ``precision`` (fp32 | bf16 | fp16) on the model's current device,
@@ -159,6 +165,13 @@ class TLNet(nn.Module):
             pool5, feat = self.backbone(images)
             logits = self.objectness(pool5[:: self.views])
         return pool5, feat, logits.float()
+
+    def maps(self, frames) -> tuple:
+        """What inference reads of the CNN for a batch of F frames: ((F, 2, H/32, W/32)
+        objectness logits, F (V, C_rpn, H_in, W_in) RPN maps, F (V, C, H_in, W_in) feature
+        maps), the maps float32 NCHW, one view pair per frame."""
+        _, feat, obj_logits = self.features(frames)
+        return obj_logits, self.rpn_map(feat).split(self.views), feat.float().contiguous().split(self.views)
 
     def rpn_map(self, feat: torch.Tensor) -> torch.Tensor:
         """The 1x1 bottleneck the RPN crops from, computed in the model's precision and returned
@@ -228,14 +241,29 @@ class TLNet(nn.Module):
         ``refine_context`` k the refinement's input is (N, 2C', size, size): the tight crops'
         channels, then those of the crops of the same RoIs grown k times (:func:`grow_rois`),
         fused alike (their own s_i in stereo)."""
+        return self.fuse_head_crops(self.head_crops(fmap, boxes, inp, stage, rois, first), stage)
+
+    def head_crops(self, fmap: torch.Tensor, boxes: np.ndarray, inp: FrameInput, stage: str, rois=None,
+                   first: int = 0) -> list:
+        """The unfused crops a head reads, as :meth:`roi_crops` gives them: [left] in mono,
+        [left, right] in stereo; under the refinement's ``refine_context`` the same again for
+        the grown RoIs. :meth:`fuse_head_crops` turns them into the head's input (the exported
+        head graphs take these crops: :mod:`tlnet.export`)."""
         k = self.cfg.refine_context if stage == "refine" else 0
         if k and rois is None:
             rois = self.project_rois(boxes, inp, first)
-        x = self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage, rois, first), stage)
-        if not k:
-            return x
-        wide = self.fuse_crops(*self.roi_crops(fmap, boxes, inp, stage, grow_rois(rois, k), first), stage)
-        return torch.cat([x, wide], dim=1)
+        crops = [c for c in self.roi_crops(fmap, boxes, inp, stage, rois, first) if c is not None]
+        if k:
+            crops += [c for c in self.roi_crops(fmap, boxes, inp, stage, grow_rois(rois, k), first) if c is not None]
+        return crops
+
+    def fuse_head_crops(self, crops, stage: str) -> torch.Tensor:
+        """A head's input from :meth:`head_crops`' list: each view pair fused
+        (:meth:`fuse_crops`), the tight crops' channels first, the grown ones' after."""
+        v = self.views
+        groups = [crops[i:i + v] for i in range(0, len(crops), v)]
+        fused = [self.fuse_crops(g[0], g[1] if v == 2 else None, stage) for g in groups]
+        return fused[0] if len(fused) == 1 else torch.cat(fused, dim=1)
 
     def fuse_crops(self, left: torch.Tensor, right, stage: str) -> torch.Tensor:
         """Head input from :meth:`roi_crops`' output: ``left`` as it is in mono (``right`` is
@@ -497,8 +525,7 @@ class TLNet(nn.Module):
     def detect(self, frames: list) -> list:
         """Detections of a batch of frames, one :meth:`predict` dict per frame."""
         with self._part("backbone"):
-            pool5, feat, obj_logits = self.features(frames)
-        rpn_maps, ref_maps = self.rpn_map(feat).split(self.views), feat.float().contiguous().split(self.views)
+            obj_logits, rpn_maps, ref_maps = self.maps(frames)
         return [self._frame_detections(inp, obj_logits[i], rpn_maps[i], ref_maps[i]) for i, inp in enumerate(frames)]
 
     def _frame_detections(self, inp: FrameInput, obj_logits, rpn_map, ref_map) -> dict:

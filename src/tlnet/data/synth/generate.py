@@ -149,7 +149,7 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
 def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375,
                  road_grade: float = KITTI_ROAD_GRADE, baseline: float = KITTI_BASELINE,
                  plane_error: float = KITTI_PLANE_ERROR, plane_tilt_error: float = 0.0,
-                 counts: dict | None = None) -> SynthFrame:
+                 counts: dict | None = None, rig: dict | None = None) -> SynthFrame:
     """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes).
 
     The scene depends on (seed, index, road_grade, counts) only (``counts``: mean objects
@@ -159,12 +159,23 @@ def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375
     plane estimate (``plane_error`` metres, ``plane_tilt_error`` degrees) is drawn from
     a stream of its own, so it changes only ``planes/``.
     """
-    calib = make_calib(width, height, baseline)
-    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade, counts=counts)
+    calib = make_calib(width, height, baseline) if rig is None else rig_calib(rig, width, height)
+    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade, counts=counts,
+                         camera_height=1.65 if rig is None else rig["camera_height"])
     if plane_error > 0 or plane_tilt_error > 0:
         rng = np.random.default_rng([int(seed), int(index), PLANE_ERROR_STREAM])
         scene.plane_estimate = estimate_plane(scene.plane, rng, plane_error, plane_tilt_error)
     return render_scene(scene, width, height, calib)
+
+
+def rig_calib(rig: dict, width: int, height: int) -> dict:
+    """:func:`make_calib`'s dict for a user's rectified rig: ``rig`` holds its "P2" and "P3"
+    (3 x 4, for a ``width`` x ``height`` image) and "camera_height" (metres). P0 and P1 are
+    set to P2 and P3 (the rig has no grey cameras); the LiDAR and IMU poses stay KITTI's."""
+    calib = make_calib(width, height)
+    P2, P3 = (np.asarray(rig[k], dtype=np.float64).reshape(3, 4) for k in ("P2", "P3"))
+    calib.update(P0=P2.copy(), P1=P3.copy(), P2=P2, P3=P3)
+    return calib
 
 
 def _save_png(path: Path, image: np.ndarray, compress_level: int) -> None:
@@ -199,8 +210,9 @@ def _label_summary(labels: Objects) -> list:
 
 
 def _work(job):
-    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts = job
-    frame = render_frame(index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts)
+    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts, rig = job
+    frame = render_frame(index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts,
+                         rig)
     write_frame(root, f"{index:06d}", frame)
     return index, _label_summary(frame.labels)
 
@@ -287,7 +299,7 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
                      height: int = 375, workers: int | None = None, force: bool = False,
                      progress: bool = True, contact_sheet: bool = True, road_grade: float = KITTI_ROAD_GRADE,
                      baseline: float = KITTI_BASELINE, plane_error: float = KITTI_PLANE_ERROR,
-                     plane_tilt_error: float = 0.0, counts: dict | None = None) -> dict:
+                     plane_tilt_error: float = 0.0, counts: dict | None = None, rig: dict | None = None) -> dict:
     """Write a synthetic stereo dataset in the KITTI object layout.
 
     Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
@@ -309,6 +321,9 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         counts: {type: mean objects per frame} for some of ``COUNT_MEAN``'s types (Car,
             Van, Pedestrian, Cyclist, Misc), replacing their KITTI-like means; the
             others keep theirs. More of a class than the street holds are not placed.
+        rig: render through a user's rectified cameras instead of KITTI's: {"P2", "P3"
+            (3 x 4 for this width and height), "camera_height" (metres)} (see
+            :func:`rig_calib`); ``baseline`` is then the rig's own.
 
     Returns:
         The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
@@ -319,20 +334,46 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     workers = _check_arguments(frames, val_fraction, width, height, workers, road_grade, baseline, plane_error,
                                plane_tilt_error)
     counts = check_counts(counts)
+    rig = _check_rig(rig, width, height)
+    if rig is not None:
+        baseline = float((rig["P2"][0][3] - rig["P3"][0][3]) / rig["P3"][0][0])
     out = Path(out)
     _prepare_out(out, force)
     frames = int(frames)
     jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline),
-             float(plane_error), float(plane_tilt_error), counts) for i in range(frames)]
+             float(plane_error), float(plane_tilt_error), counts, rig) for i in range(frames)]
     start = time.perf_counter()
     per_frame = _render_frames(jobs, workers, progress)
     seconds = time.perf_counter() - start
     ids, n_train = _write_splits(out, frames, val_fraction)
     stats = _write_stats(out, per_frame, width, height, int(seed), n_train, road_grade, baseline, plane_error,
                          plane_tilt_error, counts)
+    if rig is not None:
+        stats["rig"] = rig
+        atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
     if contact_sheet:
         make_contact_sheet(out, [ids[i] for i in _busy_frames(per_frame)], out / "contact_sheet.png")
     return dict(stats, seconds=round(seconds, 3), frames_per_second=round(frames / max(seconds, 1e-9), 3))
+
+
+def _check_rig(rig, width: int, height: int):
+    """A plain-list copy of a ``rig`` dict, checked: a horizontal rectified pair (the right
+    camera to the right, the same rows), its principal point inside the image, a camera height
+    in (0.3, 5) metres; None for None."""
+    if rig is None:
+        return None
+    P2, P3 = (np.asarray(rig[k], dtype=np.float64).reshape(3, 4) for k in ("P2", "P3"))
+    h = float(rig.get("camera_height", 1.65))
+    if not np.allclose(P2[:, :3], P3[:, :3]) or abs(P3[1, 3] - P2[1, 3]) > 1e-6 * abs(P3[0, 3]):
+        raise TLNetError("--calib: P2 and P3 are not a rectified horizontal pair (same intrinsics, same rows)")
+    if P3[0, 3] >= P2[0, 3]:
+        raise TLNetError("--calib: camera 3 is not to the right of camera 2 (P3[0,3] must be below P2[0,3])")
+    if not (0 < P2[0, 2] < width and 0 < P2[1, 2] < height):
+        raise TLNetError(f"--calib: the principal point ({P2[0, 2]:.0f}, {P2[1, 2]:.0f}) lies outside a "
+                         f"{width}x{height} image: pass the rig's image size (--width, --height)")
+    if not 0.3 < h < 5.0:
+        raise TLNetError(f"--camera-height must be in (0.3, 5) metres, got {h}")
+    return {"P2": P2.tolist(), "P3": P3.tolist(), "camera_height": h}
 
 
 def _check_arguments(frames, val_fraction, width, height, workers, road_grade, baseline, plane_error,

@@ -145,9 +145,10 @@ def sample_size(rng, typ: str) -> tuple:
     return tuple(float(np.clip(rng.normal(m, s), lo, hi)) for m, s, lo, hi in SIZE_STATS[typ])
 
 
-def sample_plane(rng) -> np.ndarray:
-    """Ground plane: camera height 1.65 +- 0.04 m, pitch/roll within ~1.4 / 1.1 degrees."""
-    height = 1.65 + float(np.clip(rng.normal(0.0, 0.04), -0.1, 0.1))
+def sample_plane(rng, camera_height: float = 1.65) -> np.ndarray:
+    """Ground plane: camera height ``camera_height`` (KITTI's 1.65 m) +- 0.04 m, pitch/roll
+    within ~1.4 / 1.1 degrees."""
+    height = float(camera_height) + float(np.clip(rng.normal(0.0, 0.04), -0.1, 0.1))
     pitch = float(np.clip(rng.normal(0.0, 0.01), -0.025, 0.025))
     roll = float(np.clip(rng.normal(0.0, 0.008), -0.02, 0.02))
     n = np.array([np.tan(roll), -1.0, np.tan(pitch)])
@@ -274,7 +275,8 @@ def estimate_plane(plane, rng, height_error: float, tilt_error_deg: float = 0.0)
 ROAD_BREAK_RANGE = (8.0, 35.0)
 
 
-def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0, counts: dict | None = None) -> Scene:
+def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0, counts: dict | None = None,
+                 camera_height: float = 1.65) -> Scene:
     """A random scene for the left camera ``P2`` and image size.
 
     Objects: Poisson counts per class (``COUNT_MEAN``, any of whose means ``counts``
@@ -289,7 +291,7 @@ def sample_scene(rng, P2, width: int, height: int, road_grade: float = 0.0, coun
     """
     P2 = np.asarray(P2, dtype=np.float64)
     f, cx, tx = P2[0, 0], P2[0, 2], P2[0, 3]
-    plane = sample_plane(rng)
+    plane = sample_plane(rng, camera_height)
     bg = sample_background(rng)
     x_lo, x_hi = _walls_x(bg)
     order = []
