@@ -1,11 +1,20 @@
-"""Synthetic data against real KITTI: how far KITTI's ground planes are from its boxes (the
-error ``tlnet synth`` imitates), and a contact sheet of each class's objects.
+"""Synthetic data against real KITTI: image and scene statistics side by side, how far KITTI's
+ground planes are from its boxes (the error ``tlnet synth`` imitates), and a contact sheet of
+each class's objects.
 
 Usage:
+    python benchmarks/synth_vs_real.py stats --data data/kl2k [--split val] [--frames 100]
+        [--real ../shared/data/kitti_samples]
     python benchmarks/synth_vs_real.py planes [--root ../shared/data/kitti_samples/training]
         [--fit-break 8,35]
     python benchmarks/synth_vs_real.py crops --data data/kl2k --split val --out runs/class_crops.png \\
         [--classes Car,Pedestrian,Cyclist] [--per-class 12] [--min-height 40] [--row-height 96]
+
+``stats``: what differs between the synthetic scenes and real photographs. From the pixels of
+the left images (the real frames' labels are a test set and are not read): luminance mean,
+contrast, range and clipping, saturation, colour, sensor noise and gradient, mean ± std over
+frames, synthetic beside real; then the synthetic Car labels' scene (cars per frame against
+KITTI's published count, 2D height, depth, occlusion, truncation and position shares).
 
 ``planes``: for every frame with a ``planes/`` file, each labelled object's bottom centre
 (the label's x, y, z) is measured against the plane: its signed height above it (positive:
@@ -143,9 +152,88 @@ def contact_sheet(args) -> None:
     print(f"wrote {args.out}")
 
 
+# published KITTI statistics (../shared/reference/kitti_classes.md: label_2 lines of the 7,481
+# training frames), per frame
+KITTI_PER_FRAME = {"Car": 28742 / 7481, "Pedestrian": 4487 / 7481, "Cyclist": 1627 / 7481}
+H_BINS = ((0, 25), (25, 40), (40, 80), (80, 150), (150, 1e9))
+Z_BINS = ((0, 10), (10, 20), (20, 30), (30, 50), (50, 1e9))
+
+
+def image_stats(rgb: np.ndarray) -> dict:
+    """Pixel statistics of one (H, W, 3) uint8 image: luminance mean and std, its 1st and 99th
+    percentiles, the clipped fractions, mean saturation, the channels' means, the noise sigma
+    (Immerkaer's estimator: the mean absolute response to a 3x3 kernel that cancels smooth
+    surfaces, times sqrt(pi/2)/6) and the mean gradient magnitude."""
+    x = rgb.astype(np.float64)
+    y = 0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
+    mx, mn = x.max(axis=2), x.min(axis=2)
+    sat = np.where(mx > 0, (mx - mn) / np.maximum(mx, 1e-9), 0.0)
+    k = (y[:-2, :-2] - 2 * y[:-2, 1:-1] + y[:-2, 2:] - 2 * y[1:-1, :-2] + 4 * y[1:-1, 1:-1] - 2 * y[1:-1, 2:]
+         + y[2:, :-2] - 2 * y[2:, 1:-1] + y[2:, 2:])
+    noise = np.sqrt(np.pi / 2) / 6 * np.abs(k).mean()
+    gy, gx = np.gradient(y)
+    p1, p99 = np.percentile(y, [1, 99])
+    return {"luma mean": y.mean(), "luma std": y.std(), "luma p1": p1, "luma p99": p99,
+            "clipped white %": 100 * (x.max(axis=2) >= 254).mean(), "clipped black %": 100 * (y <= 2).mean(),
+            "saturation": sat.mean(), "R mean": x[..., 0].mean(), "G mean": x[..., 1].mean(),
+            "B mean": x[..., 2].mean(), "noise sigma": noise, "gradient": np.hypot(gx, gy).mean()}
+
+
+def _label_rows(root: Path, ids) -> dict:
+    """Scene statistics of the Car labels of frames ``ids``: 2D heights, depths, occlusion and
+    truncation levels, where the 2D boxes sit, and the cars per frame."""
+    h, z, occ, trunc, u, v, n = [], [], [], [], [], [], 0
+    for fid in ids:
+        lab = read_labels(root / "label_2" / f"{fid}.txt").of_type("Car")
+        n += len(lab)
+        h += list(lab.box2d[:, 3] - lab.box2d[:, 1])
+        z += list(lab.boxes[:, 2])
+        occ += list(lab.occluded)
+        trunc += list(lab.truncated)
+        u += list((lab.box2d[:, 0] + lab.box2d[:, 2]) / 2)
+        v += list(lab.box2d[:, 3])
+    return {"n": n, "frames": len(ids), "h": np.array(h), "z": np.array(z), "occ": np.array(occ),
+            "trunc": np.array(trunc), "u": np.array(u), "v": np.array(v)}
+
+
+def stats_report(args) -> None:
+    """The ``stats`` subcommand (module docstring)."""
+    from tlnet.data.kitti import load_image, read_split
+
+    synth = Path(args.data) / "training"
+    ids = read_split(Path(args.data) / "ImageSets" / f"{args.split}.txt")[: args.frames]
+    real = Path(args.real) / "training" if (Path(args.real) / "training").is_dir() else Path(args.real)
+    real_ids = sorted(p.stem for p in (real / "image_2").glob("*.png"))
+    if not real_ids:
+        raise SystemExit(f"no real images under {real}/image_2")
+    print(f"image statistics (left images, pixels only): {len(ids)} synthetic frames of {args.data} "
+          f"against {len(real_ids)} real frames of {real}; mean ± std over frames")
+    per = {"synthetic": [image_stats(load_image(synth / "image_2" / f"{i}.png")) for i in ids],
+           "real": [image_stats(load_image(real / "image_2" / f"{i}.png")) for i in real_ids]}
+    print(f"| statistic | synthetic | real | real / synthetic |\n|---|---|---|---|")
+    for key in per["real"][0]:
+        a = np.array([d[key] for d in per["synthetic"]])
+        b = np.array([d[key] for d in per["real"]])
+        ratio = b.mean() / a.mean() if abs(a.mean()) > 1e-9 else float("nan")
+        print(f"| {key} | {a.mean():.2f} ± {a.std():.2f} | {b.mean():.2f} ± {b.std():.2f} | {ratio:.2f} |")
+    s = _label_rows(synth, ids)
+    print(f"\nscene statistics of the synthetic Car labels ({s['n']} cars in {s['frames']} frames), against the "
+          "published KITTI counts (kitti_classes.md); the real frames' labels are a test set and are not read")
+    print(f"cars per frame: synthetic {s['n'] / max(s['frames'], 1):.2f}, KITTI {KITTI_PER_FRAME['Car']:.2f}")
+    for name, values, bins in (("2D height (px)", s["h"], H_BINS), ("depth (m)", s["z"], Z_BINS)):
+        shares = [100 * ((values >= lo) & (values < hi)).mean() for lo, hi in bins]
+        print(f"{name}: " + ", ".join(f"{lo:g}-{'' if hi > 1e8 else f'{hi:g}'} {p:.0f} %"
+                                      for (lo, hi), p in zip(bins, shares)))
+    print("occlusion 0 / 1 / 2 / 3: " + " / ".join(f"{100 * (s['occ'] == k).mean():.0f} %" for k in range(4)))
+    print(f"truncated > 0: {100 * (s['trunc'] > 0).mean():.0f} %, > 0.3: {100 * (s['trunc'] > 0.3).mean():.0f} %")
+    w = load_image(synth / "image_2" / f"{ids[0]}.png").shape[1]
+    print("2D box centre across the image (thirds, left to right): "
+          + " / ".join(f"{100 * ((s['u'] >= k * w / 3) & (s['u'] < (k + 1) * w / 3)).mean():.0f} %" for k in range(3)))
+
+
 def parse_args(argv=None):
     ap = common.parser(__doc__)
-    sub = ap.add_subparsers(dest="command", required=True, metavar="{planes,crops}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="{planes,crops,stats}")
     p = sub.add_parser("planes", help="heights of KITTI's boxes above its ground planes",
                        formatter_class=ap.formatter_class)
     p.add_argument("--root", default="../shared/data/kitti_samples/training", help="a KITTI training folder")
@@ -159,6 +247,12 @@ def parse_args(argv=None):
     c.add_argument("--per-class", type=int, default=12)
     c.add_argument("--min-height", type=float, default=40.0)
     c.add_argument("--row-height", type=int, default=96)
+    st = sub.add_parser("stats", help="synthetic against real: pixels of the images, and the labels' scene",
+                        formatter_class=ap.formatter_class)
+    common.add_data(st)
+    common.add_split(st, "val")
+    common.add_frames(st, 100)
+    st.add_argument("--real", default="../shared/data/kitti_samples", help="a KITTI folder of real frames")
     args = ap.parse_args(argv)
     if args.command == "planes" and len(args.fit_break) != 2:
         p.error("--fit-break: two depths, e.g. 8,35")
@@ -167,7 +261,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> None:
     args = parse_args(argv)
-    {"planes": plane_report, "crops": contact_sheet}[args.command](args)
+    {"planes": plane_report, "crops": contact_sheet, "stats": stats_report}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,82 @@
+"""``tlnet eval-real``: a mono model on labelled real frames, against the ceiling of those frames."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tlnet.cli import main
+from tlnet.data.kitti import Objects, read_labels
+from tlnet.realframes import labelled_frames, match_counts, real_frame_report
+
+from test_detect import checkpoints  # noqa: F401  (module fixture: tiny mono and stereo checkpoints)
+from test_model import scene  # noqa: F401
+
+
+def _objects(boxes2d, boxes3d, scores=None, types=None):
+    n = len(boxes2d)
+    return Objects(types=types or ["Car"] * n, truncated=np.zeros(n), occluded=np.zeros(n, np.int64),
+                   alpha=np.zeros(n), box2d=np.asarray(boxes2d, float).reshape(-1, 4),
+                   boxes=np.asarray(boxes3d, float).reshape(-1, 7), score=None if scores is None else np.asarray(scores))
+
+
+def test_match_counts_by_hand():
+    car_a, car_b = [0, 1.65, 20, 1.5, 1.6, 3.9, 0], [5, 1.65, 30, 1.5, 1.6, 3.9, 0]
+    gt = [_objects([[100, 100, 200, 180], [400, 100, 450, 140]], [car_a, car_b])]
+    det = [_objects([[100, 100, 200, 180],      # on car a, both tests
+                     [102, 101, 201, 181],      # a duplicate of it: car a is taken, a false positive
+                     [400, 100, 450, 140],      # car b in 2D, but 3 m too far in BEV
+                     [700, 100, 750, 140]],     # nothing
+                    [car_a, car_a, [5, 1.65, 33, 1.5, 1.6, 3.9, 0], [20, 1.65, 40, 1.5, 1.6, 3.9, 0]],
+                    scores=[0.9, 0.8, 0.7, 0.2])]
+    c = match_counts(gt, det, min_score=0.3)  # the 0.2 detection is not counted
+    assert c == {"cars": 2, "detections": 3, "tp_2d": 2, "tp_bev": 1, "fp_2d": 1, "fp_bev": 2}
+
+
+def test_perfect_detections_reach_the_ceiling_and_a_stereo_model_is_refused(scene, checkpoints, tmp_path,  # noqa: F811
+                                                                             monkeypatch):
+    from tlnet.inference import load_model
+    from tlnet.model.detector import TLNet
+
+    model, _ = load_model(checkpoints["mono"], "cpu")
+    labels = {fid: read_labels(scene / "training" / "label_2" / f"{fid}.txt") for fid in ("000000", "000001")}
+    by_image = {}
+
+    def perfect(self, inp):  # the frame's own cars, scored 1
+        cars = labels[by_image[inp.images.sum().item()]].of_type("Car")
+        return {"boxes": cars.boxes, "scores": np.ones(len(cars)), "labels": np.zeros(len(cars), np.int64)}
+
+    from tlnet.data.dataset import KittiDataset
+    from tlnet.model.detector import make_input
+
+    ds = KittiDataset(scene, ["000000", "000001"], stereo=False)
+    for i in range(2):
+        by_image[make_input(ds[i], model.cfg).images.sum().item()] = ds[i].frame_id
+    monkeypatch.setattr(TLNet, "predict", perfect)
+    report = real_frame_report(model, scene, tmp_path / "r", progress=False)
+    assert labelled_frames(scene) == ["000000", "000001"]
+    for row in report["table"]:
+        assert row["R40"] == pytest.approx(row["ceiling_R40"]) and row["ceiling_R40"] > 0
+    assert report["counts"]["tp_2d"] == report["counts"]["cars"] == 4 and report["counts"]["fp_2d"] == 0
+    assert (tmp_path / "r" / "real_frames.png").stat().st_size > 10_000
+    assert sorted(p.name for p in (tmp_path / "r" / "results").iterdir()) == ["000000.txt", "000001.txt"]
+    stereo, _ = load_model(checkpoints["stereo"], "cpu")
+    from tlnet.errors import TLNetError
+
+    with pytest.raises(TLNetError, match="no right images"):
+        real_frame_report(stereo, scene, tmp_path / "s", progress=False)
+
+
+def test_eval_real_on_the_kitti_samples(kitti_samples, checkpoints, tmp_path, capsys):  # noqa: F811
+    assert main(["eval-real", "--checkpoint", str(checkpoints["mono"]), "--data", str(kitti_samples),
+                 "--out", str(tmp_path), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "13 real frames" in out and "ceiling R40" in out
+    report = json.loads((tmp_path / "real.json").read_text())
+    ap2d = report["table"][0]
+    # the 13 labelled frames' ceiling (35 cars, 20 moderate), as the evaluator gives it on the labels
+    assert ap2d["metric"] == "AP_2D@0.7" and ap2d["ceiling_R40"] == pytest.approx(47.5, abs=0.01)
+    assert ap2d["ceiling_R11"] == pytest.approx(45.45, abs=0.01) and report["counts"]["cars"] == 35
+    assert main(["eval-real", "--checkpoint", str(checkpoints["mono"]), "--data", str(kitti_samples),
+                 "--out", str(tmp_path)]) == 2
+    assert "already holds real.json" in capsys.readouterr().err
