@@ -80,3 +80,40 @@ def test_eval_real_on_the_kitti_samples(kitti_samples, checkpoints, tmp_path, ca
     assert main(["eval-real", "--checkpoint", str(checkpoints["mono"]), "--data", str(kitti_samples),
                  "--out", str(tmp_path)]) == 2
     assert "already holds real.json" in capsys.readouterr().err
+
+
+def test_pair_check_counts_cars_with_a_box_within_the_radius(scene, checkpoints, tmp_path, monkeypatch):  # noqa: F811
+    from tlnet.inference import load_model
+    from tlnet.model.detector import TLNet
+    from tlnet.realframes import pair_check
+
+    labels = scene / "training" / "label_2" / "000000.txt"
+    cars = read_labels(labels).of_type("Car")
+    assert len(cars) == 2
+    moved = cars.boxes.copy()
+    moved[0, 2] += 1.5   # 1.5 m off: found
+    moved[1, 0] += 2.5   # 2.5 m off: not found
+    extra = moved[:1].copy()
+    extra[0, 0] += 0.3   # a second box near car 0: one detection per car
+    boxes = np.concatenate([moved, extra])
+    monkeypatch.setattr(TLNet, "predict", lambda self, inp: {"boxes": boxes, "scores": np.array([0.9, 0.8, 0.7]),
+                                                             "labels": np.zeros(3, np.int64)})
+    model, _ = load_model(checkpoints["stereo"], "cpu")
+    r = pair_check(model, scene, "000000", labels, tmp_path, min_score=0.3, radius=2.0)
+    assert (r["cars"], r["within"], r["detections"]) == (2, 1, 3)
+    assert r["found"][0]["distance"] == pytest.approx(1.5, abs=0.01) and r["missed_depths"] == [cars.boxes[1, 2]]
+    assert (tmp_path / "000000_pair.png").exists() and json.loads((tmp_path / "000000_pair.json").read_text())
+
+
+def test_the_hand_made_000107_labels_read_and_fit_the_frame(kitti_samples):
+    from pathlib import Path
+
+    from tlnet.data.kitti import read_calib
+    from tlnet.geometry import project_box3d_to_2d
+
+    hand = read_labels(Path(__file__).parent / "data" / "000107_handmade.txt")
+    assert len(hand) == 6 and set(hand.types) == {"Car"}
+    P2 = read_calib(kitti_samples / "training" / "calib" / "000107.txt").P2
+    projected, _ = project_box3d_to_2d(hand.boxes, P2, (1242, 375))
+    # each 3D box projects onto the 2D box drawn on the image (by eye: within 45 px per edge)
+    assert np.abs(projected - hand.box2d).max() < 45

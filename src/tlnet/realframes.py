@@ -145,6 +145,55 @@ def _sheet(path, frames, det, min_score: float, width: int = 900) -> None:
         sheet.quantize(256).save(tmp, format="png", optimize=True)
 
 
+def pair_check(model, root, frame_id: str, labels_path, out, min_score: float = 0.3, radius: float = 2.0) -> dict:
+    """A stereo (or mono) model on one real pair whose cars were labelled by hand (``labels_path``,
+    KITTI label lines): how many labelled cars get a detection scoring at least ``min_score``
+    whose bird's-eye-view centre lies within ``radius`` metres (greedy by score, each detection
+    once). Writes ``OUT/<id>_pair.png`` (the hand labels green, the detections orange) and
+    ``OUT/<id>_pair.json``; returns the JSON's dict."""
+    from PIL import Image
+
+    from .atomic import atomic_path, atomic_write_text
+    from .data.dataset import Frame
+    from .data.kitti import Objects, load_image, read_calib, read_labels, read_plane
+    from .geometry import DEFAULT_PLANE
+    from .inference import predict_frame
+    from .viz import detection_frame
+
+    hand = read_labels(labels_path).of_type("Car")
+    t = Path(root) / "training" if (Path(root) / "training").is_dir() else Path(root)
+    calib = read_calib(t / "calib" / f"{frame_id}.txt")
+    plane_file = t / "planes" / f"{frame_id}.txt"
+    frame = Frame(frame_id, load_image(t / "image_2" / f"{frame_id}.png"),
+                  load_image(t / "image_3" / f"{frame_id}.png") if model.stereo else None, calib.P2,
+                  calib.P3 if model.stereo else None, Objects(),
+                  read_plane(plane_file) if plane_file.is_file() else DEFAULT_PLANE.copy())
+    objects = predict_frame(model, frame)
+    keep = np.flatnonzero(np.asarray(objects.score) >= min_score)
+    keep = keep[np.argsort(-np.asarray(objects.score)[keep], kind="stable")]
+    taken = np.zeros(len(hand), bool)
+    found = []
+    for k in keep:
+        d = np.hypot(hand.boxes[:, 0] - objects.boxes[k, 0], hand.boxes[:, 2] - objects.boxes[k, 2])
+        d[taken] = np.inf
+        j = int(np.argmin(d)) if len(d) else -1
+        if j >= 0 and d[j] < radius:
+            taken[j] = True
+            found.append({"car": j, "z": float(hand.boxes[j, 2]), "distance": round(float(d[j]), 2),
+                          "score": round(float(objects.score[k]), 3)})
+    report = {"frame": frame_id, "labels": str(labels_path), "cars": len(hand), "within": int(taken.sum()),
+              "radius": radius, "min_score": min_score, "detections": len(keep), "found": found,
+              "missed_depths": [float(z) for z in hand.boxes[~taken, 2]]}
+    out = Path(out)
+    img = detection_frame(frame.left, frame.P2, objects.boxes[keep], np.asarray(objects.score)[keep],
+                          title=f"{frame_id}: {int(taken.sum())} of {len(hand)} hand-labelled cars within "
+                                f"{radius:g} m", gt=hand.boxes)
+    with atomic_path(out / f"{frame_id}_pair.png") as tmp:
+        Image.fromarray(img).save(tmp, format="png")
+    atomic_write_text(out / f"{frame_id}_pair.json", json.dumps(report, indent=2) + "\n")
+    return report
+
+
 def format_report(report: dict) -> str:
     lines = [f"{len(report['frames'])} real frames, Car, moderate:",
              "| metric | R40 | R11 | ceiling R40 | ceiling R11 |", "|---|---|---|---|---|"]
@@ -157,4 +206,4 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_SAMPLES", "format_report", "labelled_frames", "match_counts", "real_frame_report"]
+__all__ = ["DEFAULT_SAMPLES", "format_report", "labelled_frames", "match_counts", "pair_check", "real_frame_report"]

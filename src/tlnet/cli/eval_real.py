@@ -18,6 +18,11 @@ def register(sub) -> None:
                                                 "$TLNET_KITTI_SAMPLES)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--min-score", type=float, default=0.3, help="score of the counted and drawn detections (0.3)")
+    p.add_argument("--pair", metavar="ID", help="instead: one pair with hand-made labels (--labels), e.g. 000107 "
+                                                "(the one real pair with a right image); a stereo model needs this")
+    p.add_argument("--labels", help="with --pair: the hand-made label file, e.g. tests/data/000107_handmade.txt")
+    p.add_argument("--radius", type=float, default=2.0, help="with --pair: a car counts as found within this "
+                                                             "bird's-eye-view distance (metres, default 2)")
     p.add_argument("--device", default="auto")
     p.add_argument("--precision", choices=("fp32", "bf16", "fp16"), default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="model.KEY=VALUE",
@@ -36,13 +41,26 @@ def run(args) -> int:
     from .detect import load_runtime
 
     root = Path(args.data or os.environ.get("TLNET_KITTI_SAMPLES") or DEFAULT_SAMPLES)
-    labelled_frames(root)  # a bad folder fails before the model loads
+    if args.pair:
+        if not args.labels or not Path(args.labels).is_file():
+            raise TLNetError("--pair needs --labels FILE (hand-made KITTI label lines of the pair's cars)",
+                             args.labels)
+    else:
+        labelled_frames(root)  # a bad folder fails before the model loads
     if (Path(args.out) / "real.json").exists() and not args.force:
         raise TLNetError("already holds real.json; pass --force to replace it or choose another --out", args.out)
     if args.runtime == "torch" and not args.checkpoint:
         raise TLNetError("pass --checkpoint RUN/final.pt (a mono model) or --runtime onnx --model DIR")
     overrides = list(args.overrides) + ([f"train.precision={args.precision}"] if args.precision else [])
     model, cfg, what = load_runtime(args, overrides)
+    if args.pair:
+        from ..realframes import pair_check
+
+        r = pair_check(model, root, args.pair, args.labels, args.out, args.min_score, args.radius)
+        print(f"{what} on {root} {args.pair}: {r['within']} of {r['cars']} hand-labelled cars have a box within "
+              f"{r['radius']:g} m ({r['detections']} boxes scoring >= {r['min_score']}); missed at depths "
+              f"{', '.join(f'{z:.0f}' for z in r['missed_depths']) or 'none'} m -> {args.out}/{args.pair}_pair.png")
+        return 0
     report = real_frame_report(model, root, args.out, args.min_score, not args.no_progress, args.force)
     print(f"{what} on {root}:")
     print(format_report(report))
