@@ -248,7 +248,9 @@ def test_benchmarks_are_few_and_each_says_how_it_is_run_and_what_it_prints():
 
     scripts = sorted(p for p in BENCH.iterdir() if p.suffix in (".py", ".sh") and p.name != "common.py")
     assert 0 < len(scripts) <= 14
-    gone = [k.split(".", 1)[1] for k in (*REMOVED_KEYS, *MOVED_KEYS)] + [
+    # model keys by their name alone (older scripts spelled them without the section); train keys
+    # whole ("photometric" is also a word of the alignment's cost)
+    gone = [k.split(".", 1)[1] if k.startswith("model.") else k for k in (*REMOVED_KEYS, *MOVED_KEYS)] + [
         "match_rpn", "match_refine", "model.sample_rpn", "model.depth_jitter", "gt_copies", "refine_again"]
     for path in scripts:
         text = path.read_text()

@@ -5,6 +5,7 @@ import re
 import pytest
 
 from tlnet.config import (LEGACY_VALUES, MOVED_KEYS, PRESETS, REMOVED_IN, REMOVED_KEYS, RULES, Config, ModelConfig,
+                          removed_in,
                           TrainConfig, apply_inference_overrides, canonical_key, config_from_dict, config_items, make_config,
                           validate)
 from tlnet.errors import TLNetError
@@ -225,13 +226,14 @@ def test_a_removed_option_is_refused_naming_the_last_commit_that_has_it(key):
     with pytest.raises(TLNetError) as err:
         make_config("tiny", [f"{key}={value}"])
     assert str(err.value) == (f"'{key}' was removed (tried, not adopted: docs/experiments.md); the last commit "
-                              f"that has it is {REMOVED_IN}")
+                              f"that has it is {removed_in(key)}")
 
 
 def test_a_checkpoint_holding_a_removed_option_loads_only_at_its_old_default():
     d = make_config("tiny").to_dict()
     for key, off in REMOVED_KEYS.items():
-        d["model"][key.split(".", 1)[1]] = off
+        section, name = key.split(".", 1)
+        d[section][name] = off
     assert config_from_dict(d) == make_config("tiny")  # every removed key at its "off" value: dropped
     d["model"]["refine_iterate"] = "score"
     with pytest.raises(TLNetError) as err:

@@ -1,7 +1,5 @@
 """Horizontal-flip augmentation: mirrored scene, flipped images, swapped stereo pair."""
 
-import dataclasses
-
 import numpy as np
 import torch
 
@@ -86,36 +84,3 @@ def test_frame_input_flip(scene):  # noqa: F811
         if mode == "stereo":
             np.testing.assert_allclose(back.P3, inp.P3, atol=1e-9)
 
-
-def test_photometric_response_is_one_for_both_views_and_keeps_the_geometry(scene):  # noqa: F811
-    from tlnet.model.inputs import photometric
-
-    cfg = make_config("tiny", mode="stereo")
-    inp = make_input(KittiDataset(scene, ["000000"], stereo=True)[0], cfg.model)
-    same = dataclasses.replace(inp, images=inp.images[[0, 0]])  # a pair of two equal views
-    mean = torch.tensor(cfg.model.pixel_mean).view(1, 3, 1, 1)
-    outs = [photometric(same, np.random.default_rng(s), cfg.model.pixel_mean) for s in range(6)]
-    for out in outs:
-        px = out.images + mean
-        assert px.min() >= -1e-3 and px.max() <= 255 + 1e-3  # clipped like a sensor
-        # the views differ by their own sensor noise only (sigma at most 3 grey levels)
-        assert (out.images[0] - out.images[1]).std() <= 3 * np.sqrt(2) * 1.05
-        np.testing.assert_array_equal(out.P2, inp.P2)
-        np.testing.assert_array_equal(out.gt_boxes, inp.gt_boxes)
-    # one seed, one response; different seeds, different ones
-    again = photometric(same, np.random.default_rng(3), cfg.model.pixel_mean)
-    assert torch.equal(again.images, outs[3].images)
-    assert not torch.allclose(outs[0].images, outs[1].images, atol=1.0)
-    # brightness moves with the drawn gain: the mean changes by more than the noise could
-    assert max(abs(float((o.images - same.images).mean())) for o in outs) > 5.0
-
-
-def test_photometric_default_is_off_and_training_runs_with_it(scene, tmp_path):  # noqa: F811
-    from tlnet.training import train
-
-    base = make_config("tiny", mode="mono")
-    aug = make_config("tiny", mode="mono", overrides=["train.photometric=0.0"])
-    assert aug.to_dict() == base.to_dict()
-    train(make_config("tiny", mode="mono", overrides=["train.photometric=1.0"]), scene, "train", tmp_path / "p",
-          progress=False)
-    assert (tmp_path / "p" / "final.pt").exists()

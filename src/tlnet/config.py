@@ -205,9 +205,6 @@ class TrainConfig:
     val_every: int = 0  # 0: only at the end
     val_frames: int = 200
     flip: float = 0.0  # probability of the horizontal-flip augmentation per iteration (paper and official: none)
-    # probability of a random camera response (exposure, contrast, saturation, gamma, noise) on
-    # both views of a frame (tlnet.model.inputs.photometric); 0: none (the paper's)
-    photometric: float = 0.0
     skip_empty: bool = True  # skip frames without ground-truth objects of the classes (official)
     device: str = "auto"  # "auto": CUDA when present
     threads: int = 0  # torch CPU threads, 0: default
@@ -411,13 +408,20 @@ MOVED_KEYS = {**{f"model.objectness_{k}": f"model.objectness.{k}"
 REMOVED_KEYS = {"model.rpn_class_outputs": False, "model.refine_centre_radius": 0.0, "model.refine_gt_copies": 0,
                 "model.refine_gt_shift": 0.15, "model.refine_class_balance": False,
                 "model.refine_pos_iou_small": 0.0, "model.refine_neg_iou_small": 0.0,
-                "model.refine_iterate": "off", "model.final_vote_iou": 0.0, "model.align_occlusion": False}
-REMOVED_IN = "55461c6"  # the last commit that has the options of REMOVED_KEYS
+                "model.refine_iterate": "off", "model.final_vote_iou": 0.0, "model.align_occlusion": False,
+                "train.photometric": 0.0}
+REMOVED_IN = "55461c6"  # the last commit that has the options of REMOVED_KEYS, but for:
+REMOVED_LATER = {"train.photometric": "ac2ce19"}
+
+
+def removed_in(key: str) -> str:
+    """The last commit that has the removed option ``key``."""
+    return REMOVED_LATER.get(key, REMOVED_IN)
 
 
 def _removed(key: str) -> TLNetError:
     return TLNetError(f"'{key}' was removed (tried, not adopted: docs/experiments.md); the last commit that has "
-                      f"it is {REMOVED_IN}")
+                      f"it is {removed_in(key)}")
 
 
 def canonical_key(key: str) -> str:
@@ -621,7 +625,6 @@ TRAIN_RULES = {
     "val_every": _integer(0, " (0: only at the end)"),
     "val_frames": _integer(0, " (0: every frame of the split)"),  # tlnet.training._validate
     "flip": _between(0, 1, note=" (a probability)"),
-    "photometric": _between(0, 1, note=" (a probability)"),
     "skip_empty": _FLAG,
     # the syntax only: whether the device exists is checked when the run starts
     "device": ((lambda v: isinstance(v, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", v) is not None),

@@ -9,7 +9,6 @@ frame ``i`` carry those batch indices (:meth:`tlnet.model.detector.TLNet.project
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,33 +62,6 @@ class FrameInput:
             box2d = project_box3d_to_2d(boxes, P2, self.image_size)[0] if len(boxes) else self.gt_box2d.copy()
         return FrameInput(images, P2, P3, self.image_size, mirror_plane(self.plane), boxes, box2d, self.frame_id,
                           not self.flipped, self.gt_labels)
-
-
-def photometric(inp: FrameInput, rng: np.random.Generator, pixel_mean) -> FrameInput:
-    """The frame with one random camera response applied to both views (training augmentation):
-    exposure gain x e^U(-0.4, 0.4), contrast about mid-grey x U(0.8, 1.5), saturation x
-    U(0.7, 1.4), gamma e^U(-0.3, 0.3), values clipped to [0, 255] (so highlights saturate, as
-    a real sensor's do), then sensor noise of sigma U(0, 3) grey levels drawn for each view.
-    Why: real photographs have 1.5x the synthetic scenes' luminance contrast, 13 % clipped
-    white pixels against 0.1 % and 1.2x their saturation (benchmarks/synth_vs_real.py stats).
-    One response for both views keeps them matching, as a calibrated pair's exposure does;
-    the geometry, the labels and the calibration are unchanged. ``images`` hold pixel values
-    minus ``pixel_mean``; the result does too."""
-    mean = torch.tensor(pixel_mean, dtype=torch.float32).view(1, 3, 1, 1)
-    gain, gamma = float(np.exp(rng.uniform(-0.4, 0.4))), float(np.exp(rng.uniform(-0.3, 0.3)))
-    contrast, saturation = float(rng.uniform(0.8, 1.5)), float(rng.uniform(0.7, 1.4))
-    sigma = float(rng.uniform(0.0, 3.0))
-    noise_seed = int(rng.integers(1 << 62))
-    x = ((inp.images.float() + mean) * gain).clamp(0, 255) / 255.0
-    x = x ** gamma
-    x = (x - 0.5) * contrast + 0.5
-    grey = (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3])
-    x = grey + (x - grey) * saturation
-    x = x.clamp(0, 1) * 255.0
-    if sigma > 0:
-        g = torch.Generator().manual_seed(noise_seed)
-        x = (x + sigma * torch.randn(x.shape, generator=g)).clamp(0, 255)
-    return dataclasses.replace(inp, images=(x - mean).to(inp.images.dtype))
 
 
 @dataclass
