@@ -128,6 +128,9 @@ def test_export_cli_refuses_to_overwrite_and_bad_folders_exit_2(scene, exported,
     err = capsys.readouterr().err
     assert "not empty" in err and err.count("\n") == 1
     assert [p.name for p in taken.iterdir()] == ["mine.txt"]
+    # --force replaces an export, never a folder of other files (here: the run folder itself)
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(ckpt.parent), "--force"]) == 2
+    assert "not an export's" in capsys.readouterr().err and ckpt.exists()
     assert main(["export", "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "e")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err and not (tmp_path / "e").exists()
     t = scene / "training"

@@ -80,6 +80,11 @@ def test_eval_real_on_the_kitti_samples(kitti_samples, checkpoints, tmp_path, ca
     assert main(["eval-real", "--checkpoint", str(checkpoints["mono"]), "--data", str(kitti_samples),
                  "--out", str(tmp_path)]) == 2
     assert "already holds real.json" in capsys.readouterr().err
+    # --pair writes other files: an earlier run's are protected too, before the model loads
+    pair = ["eval-real", "--checkpoint", str(checkpoints["mono"]), "--data", str(kitti_samples), "--out", str(tmp_path),
+            "--pair", "000107", "--labels", str(kitti_samples / "training" / "label_2" / "000000.txt")]
+    assert main(pair + ["--no-progress"]) == 0 and main(pair) == 2
+    assert "already holds 000107_pair.png" in capsys.readouterr().err
 
 
 def test_pair_check_counts_cars_with_a_box_within_the_radius(scene, checkpoints, tmp_path, monkeypatch):  # noqa: F811

@@ -129,6 +129,23 @@ def test_calib_refuses_bad_input_in_one_line_and_writes_nothing(opencv_file, tmp
     assert main(["calib", "--opencv", str(opencv_file), "--out", str(tmp_path / "c2.txt"),
                  "--camera-height", "-1"]) == 2
     assert "--camera-height" in capsys.readouterr().err
+    # a calibration in millimetres, and an image size of another shape: one line each
+    mm = tmp_path / "mm.yml"
+    mm.write_text(text.replace("-3.0", "-300.").replace("-2.9", "-299."))
+    rig = read_opencv_stereo(opencv_file)
+    fs = cv2.FileStorage(str(mm), cv2.FILE_STORAGE_WRITE)
+    for name, m in (("K1", rig.K1), ("D1", rig.D1), ("K2", rig.K2), ("D2", rig.D2), ("R", rig.R), ("T", rig.T * 1000)):
+        fs.write(name, m)
+    fs.write("image_width", SIZE[0])
+    fs.write("image_height", SIZE[1])
+    fs.release()
+    assert main(["calib", "--opencv", str(mm), "--out", str(tmp_path / "c3.txt")]) == 2
+    assert "millimetres" in capsys.readouterr().err
+    odd = tmp_path / "odd.yml"
+    odd.write_text(text.replace("image_width", "image_size: {width: 1280, height: 400}\nimage_w"))
+    assert main(["calib", "--opencv", str(odd), "--out", str(tmp_path / "c4.txt")]) in (0, 2)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("\n") <= 1
 
 
 def test_json_calibration_and_a_swapped_pair(opencv_file, tmp_path):

@@ -79,6 +79,12 @@ def test_unmatched_names_and_unequal_sizes_are_refused_before_any_work(scene, ch
     assert main(run) == 2
     assert "300x100" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+    # every frame of a sequence has one size (the video's)
+    Image.new("RGB", (300, 100)).save(left / "000001.png")
+    assert main(run) == 2
+    assert "the sequence's first image" in capsys.readouterr().err
+    (left / "000001.png").unlink()
+    (right / "000001.png").unlink()
     # a stereo model needs the right folder
     assert main(run[:3] + run[5:]) == 2
     assert "--right-dir" in capsys.readouterr().err

@@ -122,11 +122,16 @@ def export_onnx(checkpoint, out_dir, force: bool = False, opset: int = OPSET) ->
     the JSON's contents. Everything is written into a temporary folder beside ``out_dir``
     first and moved into place at the end: a failed export leaves nothing half-written, and
     an existing export is replaced only with ``force``."""
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()
     if out.exists() and not out.is_dir():
         raise TLNetError("--out is a file, not a folder", out)
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise TLNetError("is not empty; pass --force to replace the export in it or choose another --out", out)
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise TLNetError("is not empty; pass --force to replace the export in it or choose another --out", out)
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in (META, *(f"{g}.onnx" for g in GRAPHS)))
+        if foreign:  # --force replaces an export, never a folder of other files (a run folder, say)
+            raise TLNetError(f"holds files that are not an export's (e.g. {foreign[0]}); --force replaces only an "
+                             "export: choose another --out", out)
     try:
         import onnx  # noqa: F401  (the exporter's dependency)
     except ImportError:
@@ -172,7 +177,11 @@ def export_onnx(checkpoint, out_dir, force: bool = False, opset: int = OPSET) ->
             old = out.with_name(f".{out.name}.old")
             shutil.rmtree(old, ignore_errors=True)
             os.replace(out, old)
-            os.replace(tmp, out)
+            try:
+                os.replace(tmp, out)
+            except OSError:
+                os.replace(old, out)  # the previous export back in place
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, out)

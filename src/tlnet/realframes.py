@@ -40,6 +40,16 @@ def labelled_frames(root) -> list:
     return ids
 
 
+def real_outputs(root) -> list:
+    """What :func:`real_frame_report` writes under OUT, relative to it."""
+    return ["real.json", "real_frames.png"] + [f"results/{i}.txt" for i in labelled_frames(root)]
+
+
+def pair_outputs(frame_id: str) -> list:
+    """What :func:`pair_check` writes under OUT, relative to it."""
+    return [f"{frame_id}_pair.png", f"{frame_id}_pair.json"]
+
+
 def match_counts(gt, det, min_score: float) -> dict:
     """True and false positives of Car detections scoring at least ``min_score``, greedy by
     score: a detection is a 2D TP when it takes a Car label at 2D IoU >= 0.7, a BEV TP at
@@ -89,14 +99,16 @@ def real_frame_report(model, root, out, min_score: float = 0.3, progress: bool =
     from .inference import predict_frame
 
     out = Path(out)
-    if (out / "real.json").exists() and not force:
-        raise TLNetError("already holds real.json; pass --force to replace it or choose another --out", out)
+    taken = [n for n in real_outputs(root) if (out / n).exists()]
+    if taken and not force:
+        raise TLNetError(f"already holds {taken[0]}; pass --force to replace it or choose another --out", out)
     if model.stereo:
         raise TLNetError("the labelled real frames have no right images: score a mono model (tlnet detect runs a "
                          "stereo one on the pair 000107)")
     ids = labelled_frames(root)
     data = Path(root)
-    ds = KittiDataset(data, ids, stereo=False, with_labels=True)
+    ds = KittiDataset(data.parent if data.name == "training" and not (data / "training").is_dir() else data, ids,
+                      stereo=False, with_labels=True)
     gt, det, frames = [], [], []
     for i in tqdm(range(len(ds)), desc="real frames", unit="frame", disable=not progress, dynamic_ncols=True):
         frame = ds[i]
@@ -169,7 +181,8 @@ def pair_check(model, root, frame_id: str, labels_path, out, min_score: float = 
                   calib.P3 if model.stereo else None, Objects(),
                   read_plane(plane_file) if plane_file.is_file() else DEFAULT_PLANE.copy())
     objects = predict_frame(model, frame)
-    keep = np.flatnonzero(np.asarray(objects.score) >= min_score)
+    cars = np.array([t == "Car" for t in objects.types], bool)
+    keep = np.flatnonzero(cars & (np.asarray(objects.score) >= min_score))
     keep = keep[np.argsort(-np.asarray(objects.score)[keep], kind="stable")]
     taken = np.zeros(len(hand), bool)
     found = []

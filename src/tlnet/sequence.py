@@ -17,6 +17,7 @@ Videos are read and written with imageio-ffmpeg (``pip install -e '.[video]'``).
 from __future__ import annotations
 
 import os
+import re
 import time
 from pathlib import Path
 
@@ -28,10 +29,16 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm")
 VIDEO_NAME = "detections.mp4"
 
 
+def _natural(name: str) -> list:
+    """Sort key that orders frame2 before frame10."""
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", name) if t]
+
+
 def _images(folder: Path) -> dict:
     if not folder.is_dir():
         raise TLNetError("image folder not found" if not folder.exists() else "not a folder", folder)
-    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()}
+    found = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()]
+    return {p.stem: p for p in sorted(found, key=lambda p: _natural(p.stem))}
 
 
 def _size(path: Path) -> tuple:
@@ -51,6 +58,11 @@ def folder_pairs(left_dir, right_dir=None) -> list:
     left = _images(Path(left_dir))
     if not left:
         raise TLNetError(f"no images ({', '.join(IMAGE_SUFFIXES)})", left_dir)
+    first = _size(next(iter(left.values())))
+    for path in left.values():  # one size for the whole sequence: the video has one
+        if _size(path) != first:
+            raise TLNetError(f"is {_size(path)[0]}x{_size(path)[1]} but the sequence's first image is "
+                             f"{first[0]}x{first[1]}", path)
     if right_dir is None:
         return [(name, path, None) for name, path in left.items()]
     right = _images(Path(right_dir))
@@ -127,10 +139,15 @@ class VideoWriter:
         self.tmp = self.path.with_name(f".{self.path.stem}.partial.mp4")
         self.fps = fps
         self.gen = None
+        self.shape = None
         self.frames = 0
 
     def write(self, frame: np.ndarray) -> None:
+        if self.gen is not None and frame.shape != self.shape:
+            raise TLNetError(f"a video frame of {frame.shape[1]}x{frame.shape[0]} after frames of "
+                             f"{self.shape[1]}x{self.shape[0]}", self.path)
         if self.gen is None:
+            self.shape = frame.shape
             iio = _video_module()
             h, w = frame.shape[:2]
             self.gen = iio.write_frames(str(self.tmp), (w, h), fps=self.fps, codec="libx264", pix_fmt_out="yuv420p",
@@ -153,11 +170,12 @@ class VideoWriter:
 
 
 def detect_sequence(model, frames, total: int, P2, P3, plane, out, video: bool = True, maps=None,
-                    progress: bool = True, fps: float = 10.0) -> dict:
+                    progress: bool = True, fps: float = 10.0, min_score: float = 0.3) -> dict:
     """Run ``model`` (torch or ONNX) on every (name, left, right) of ``frames``: OUT/<name>.txt
     for each and, with ``video``, OUT/detections.mp4 (one frame a pair). ``maps``: the
     rectification maps of :func:`tlnet.data.rig.rectify_maps` for raw pairs. Left/right may
-    be paths (read here) or arrays. Returns {"frames", "detections", "seconds", "fps"}."""
+    be paths (read here) or arrays. The MP4 draws the detections scoring at least
+    ``min_score``; every detection is written. Returns {"frames", "detections", "seconds", "fps"}."""
     from tqdm import tqdm
 
     from .data.dataset import Frame
@@ -189,7 +207,7 @@ def detect_sequence(model, frames, total: int, P2, P3, plane, out, video: bool =
             n_det += len(objects)
             n += 1
             if writer is not None:
-                shown = objects.score >= 0.3
+                shown = objects.score >= min_score
                 writer.write(detection_frame(left, P2, objects.boxes[shown], objects.score[shown],
                                              title=f"{name}: {int(shown.sum())} boxes"))
     except BaseException:

@@ -44,6 +44,8 @@ def run(args) -> int:
 
     out = Path(args.out)
     plane = ground_plane(args.camera_height, args.pitch) if args.camera_height is not None else None
+    if args.pitch != 0.0 and args.camera_height is None:
+        raise TLNetError("--pitch goes with --camera-height (the plane it tilts)")
     if not 0.0 <= args.alpha <= 1.0:
         raise TLNetError(f"--alpha must be within [0, 1], got {args.alpha}")
     files = outputs(out, plane is not None)

@@ -145,6 +145,12 @@ def run(args) -> int:
     from ..viz import save_detection_figure
 
     maps = None
+    if not args.rectify and args.alpha != 0.0:
+        raise TLNetError("--alpha goes with --rectify")
+    if not 0.0 <= args.alpha <= 1.0:
+        raise TLNetError(f"--alpha must be within [0, 1], got {args.alpha}")
+    if args.runtime == "onnx" and args.device not in ("auto", "cpu"):
+        raise TLNetError(f"--runtime onnx runs on the CPU; leave out --device {args.device}")
     if args.rectify:
         if args.calib:
             raise TLNetError("--rectify makes the calibration from the OpenCV file: leave out --calib")
@@ -182,7 +188,7 @@ def run(args) -> int:
         from ..sequence import detect_sequence
 
         res = detect_sequence(model, frames, count, P2, P3, plane, out, video=not args.no_video, maps=maps,
-                              progress=not args.no_progress, fps=args.fps)
+                              progress=not args.no_progress, fps=args.fps, min_score=args.min_score)
         video = "" if args.no_video else f" and {out / 'detections.mp4'}"
         print(f"{cfg.model.mode} model {ckpt}: {res['frames']} pairs, {res['detections']} detections in "
               f"{res['seconds']:.1f} s ({res['fps']:.2f} pairs/s) -> {out}/<name>.txt{video}")

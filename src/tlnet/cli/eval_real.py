@@ -37,7 +37,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..errors import TLNetError
-    from ..realframes import DEFAULT_SAMPLES, format_report, labelled_frames, real_frame_report
+    from ..realframes import DEFAULT_SAMPLES, format_report, pair_outputs, real_frame_report, real_outputs
     from .detect import load_runtime
 
     root = Path(args.data or os.environ.get("TLNET_KITTI_SAMPLES") or DEFAULT_SAMPLES)
@@ -45,10 +45,14 @@ def run(args) -> int:
         if not args.labels or not Path(args.labels).is_file():
             raise TLNetError("--pair needs --labels FILE (hand-made KITTI label lines of the pair's cars)",
                              args.labels)
+        outputs = pair_outputs(args.pair)
     else:
-        labelled_frames(root)  # a bad folder fails before the model loads
-    if (Path(args.out) / "real.json").exists() and not args.force:
-        raise TLNetError("already holds real.json; pass --force to replace it or choose another --out", args.out)
+        if args.labels or args.radius != 2.0:
+            raise TLNetError("--labels and --radius go with --pair")
+        outputs = real_outputs(root)  # a bad folder fails here, before the model loads
+    taken = [n for n in outputs if (Path(args.out) / n).exists()]
+    if taken and not args.force:
+        raise TLNetError(f"already holds {taken[0]}; pass --force to replace it or choose another --out", args.out)
     if args.runtime == "torch" and not args.checkpoint:
         raise TLNetError("pass --checkpoint RUN/final.pt (a mono model) or --runtime onnx --model DIR")
     overrides = list(args.overrides) + ([f"train.precision={args.precision}"] if args.precision else [])

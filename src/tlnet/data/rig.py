@@ -18,6 +18,7 @@ sample names M1, M2) and the image size as ``image_width`` / ``image_height`` or
 from __future__ import annotations
 
 import math
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,29 +93,37 @@ def read_opencv_stereo(path) -> StereoRig:
     if not ok:
         raise TLNetError("not a readable OpenCV calibration (YAML, JSON or XML as cv2.FileStorage writes)", path)
     try:
-        found = {}
-        for key, names in _NAMES.items():
-            for name in names:
-                node = fs.getNode(name)
-                if not node.empty():
-                    found[key] = _node_array(node)
-                    break
-            if found.get(key) is None:
-                raise TLNetError(f"no {key} in the calibration ({' or '.join(names)}): it needs K1, D1, K2, D2, "
-                                 "R and T (cv2.stereoCalibrate's outputs)", path)
-        size = None
-        w, h = fs.getNode("image_width"), fs.getNode("image_height")
-        if not w.empty() and not h.empty():
-            size = (w.real(), h.real())
-        else:
-            for name in ("image_size", "imageSize", "size"):
-                node = fs.getNode(name)
-                if not node.empty():
-                    a = _node_array(node)
-                    size = tuple(np.ravel(a)) if a is not None else None
-                    break
+        return _read_nodes(fs, path)
+    except (cv2.error, ValueError, TypeError, SystemError) as exc:  # a node of another shape or type
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[-1][:100]
+        raise TLNetError(f"malformed OpenCV calibration ({first})", path) from None
     finally:
         fs.release()
+
+
+def _read_nodes(fs, path: Path) -> StereoRig:
+    """The matrices and the image size of an opened ``cv2.FileStorage``, checked."""
+    found = {}
+    for key, names in _NAMES.items():
+        for name in names:
+            node = fs.getNode(name)
+            if not node.empty():
+                found[key] = _node_array(node)
+                break
+        if found.get(key) is None:
+            raise TLNetError(f"no {key} in the calibration ({' or '.join(names)}): it needs K1, D1, K2, D2, "
+                             "R and T (cv2.stereoCalibrate's outputs)", path)
+    size = None
+    w, h = fs.getNode("image_width"), fs.getNode("image_height")
+    if not w.empty() and not h.empty():
+        size = (w.real(), h.real())
+    else:
+        for name in ("image_size", "imageSize", "size"):
+            node = fs.getNode(name)
+            if not node.empty():
+                a = _node_array(node)
+                size = tuple(np.ravel(a)) if a is not None else None
+                break
     if size is None or len(size) != 2 or not all(math.isfinite(v) and v >= 1 and v == int(v) for v in size):
         raise TLNetError("no image size (image_width and image_height, or image_size: [width, height])", path)
     shapes = {"K1": (3, 3), "K2": (3, 3), "R": (3, 3), "T": (3,)}
@@ -132,8 +141,10 @@ def read_opencv_stereo(path) -> StereoRig:
         raise TLNetError("the calibration has NaN or infinite values", path)
     if abs(np.linalg.det(found["R"]) - 1) > 1e-3:
         raise TLNetError("R is not a rotation (its determinant is not 1)", path)
-    if np.linalg.norm(found["T"]) <= 0:
-        raise TLNetError("T is zero: the two cameras are at the same place", path)
+    baseline = float(np.linalg.norm(found["T"]))
+    if not 0.01 <= baseline <= 5.0:
+        raise TLNetError(f"the baseline |T| is {baseline:g}: tlnet needs metres, from 0.01 to 5 (a calibration in "
+                         "millimetres: divide T by 1000)", path)
     return StereoRig(size=(int(size[0]), int(size[1])), **found)
 
 
@@ -202,7 +213,7 @@ def read_rig_size(calib_path):
     try:
         with np.load(p) as z:
             return tuple(int(v) for v in z["size"])
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
         raise TLNetError("unreadable rectification maps (written by tlnet calib?)", p) from None
 
 
