@@ -18,8 +18,8 @@ from tlnet.errors import TLNetError  # noqa: E402
 from tlnet.export import export_onnx, graph_inputs, load_onnx_model, read_export  # noqa: E402
 from tlnet.inference import load_model  # noqa: E402
 from tlnet.model.detector import TLNet, make_input  # noqa: E402
-from tlnet.training import train  # noqa: E402
 
+from test_detect import checkpoints  # noqa: E402,F401  (module fixture: tiny mono and stereo checkpoints)
 from test_model import scene  # noqa: E402,F401  (module fixture: a 2-frame stereo scene)
 
 # float32 graphs against the same modules in float32: what the fused kernels' summation order moves
@@ -28,14 +28,12 @@ SCORE_TOL = 1e-4
 
 
 @pytest.fixture(scope="module")
-def exported(scene, tmp_path_factory):  # noqa: F811
+def exported(checkpoints, tmp_path_factory):  # noqa: F811
+    """(checkpoint, its export folder) of the tiny mono and stereo models."""
     root = tmp_path_factory.mktemp("onnx")
-    out = {}
     for mode in ("mono", "stereo"):
-        train(make_config("tiny", mode=mode), scene, "train", root / mode, progress=False)
-        export_onnx(root / mode / "final.pt", root / f"{mode}_onnx")
-        out[mode] = (root / mode / "final.pt", root / f"{mode}_onnx")
-    return out
+        export_onnx(checkpoints[mode], root / f"{mode}_onnx")
+    return {mode: (checkpoints[mode], root / f"{mode}_onnx") for mode in ("mono", "stereo")}
 
 
 def _same_detections(a: dict, b: dict) -> None:

@@ -4,7 +4,7 @@ result file per frame and an MP4 of the boxes and the bird's-eye view.
 Sources, each a list (or stream) of (name, left, right) frames, right None for mono:
 
 * two folders, pairs matched by file name (``000012.png`` in both);
-* a KITTI raw drive folder (``DATE/DATE_drive_XXXX_sync``: ``image_02/data`` and
+* a KITTI raw drive folder (e.g. ``2011_09_26/2011_09_26_drive_0001_sync``: ``image_02/data`` and
   ``image_03/data``; its calibration is ``DATE/calib_cam_to_cam.txt``, one level up);
 * two video files, frame i of one with frame i of the other (names 000000, 000001, ...).
 
@@ -58,11 +58,15 @@ def folder_pairs(left_dir, right_dir=None) -> list:
     left = _images(Path(left_dir))
     if not left:
         raise TLNetError(f"no images ({', '.join(IMAGE_SUFFIXES)})", left_dir)
-    first = _size(next(iter(left.values())))
-    for path in left.values():  # one size for the whole sequence: the video has one
-        if _size(path) != first:
-            raise TLNetError(f"is {_size(path)[0]}x{_size(path)[1]} but the sequence's first image is "
-                             f"{first[0]}x{first[1]}", path)
+    # each header is read once: every left image the first one's size (the video has one), and
+    # every right image its left one's
+    first = None
+    for path in left.values():
+        size = _size(path)
+        first = first or size
+        if size != first:
+            raise TLNetError(f"is {size[0]}x{size[1]} but the sequence's first image is {first[0]}x{first[1]}",
+                             path)
     if right_dir is None:
         return [(name, path, None) for name, path in left.items()]
     right = _images(Path(right_dir))
@@ -73,9 +77,9 @@ def folder_pairs(left_dir, right_dir=None) -> list:
                          f"name here (e.g. {names[0]})", folder)
     pairs = [(name, left[name], right[name]) for name in left]
     for name, lp, rp in pairs:
-        if _size(lp) != _size(rp):
-            (lw, lh), (rw, rh) = _size(lp), _size(rp)
-            raise TLNetError(f"is {rw}x{rh} but its left image is {lw}x{lh}", rp)
+        rw, rh = _size(rp)
+        if (rw, rh) != first:
+            raise TLNetError(f"is {rw}x{rh} but its left image is {first[0]}x{first[1]}", rp)
     return pairs
 
 
