@@ -4,6 +4,7 @@ inference-only settings; with ``--fusion-swap``, coherence reweighting against p
 Usage:
     python benchmarks/inference_cost.py --data ROOT [--split val] [--frames 20] [--threads N]
         [--checkpoint RUN/final.pt | --preset cpu --mode stereo] [--precision bf16] [--breakdown]
+        [--plain-paths --repeat 4]
         [--set key=value ...]
 
     python benchmarks/inference_cost.py --checkpoint RUN/final.pt --data ROOT [--split val]
@@ -21,7 +22,10 @@ model of the preset is timed (``--set``: any setting of the preset), where max_a
 the anchor count (a worst case for the RoI stages). ``--breakdown`` also prints a table of
 each step of ``TLNet.predict`` (its named parts: backbone, anchors and the objectness filter,
 RPN RoIAlign, RPN head, decoding + NMS, refinement RoIAlign, refinement head + decoding +
-final NMS), to show where the time outside the backbone goes. ``--precision`` runs the model
+final NMS), to show where the time outside the backbone goes; ``--plain-paths`` prints it with
+the two exact shortcuts of inference off and on (torchvision's one-thread RoIAlign against
+:mod:`tlnet.model.roialign`, the whole RPN head against ``TLNet.rpn_for_proposals``), medians
+of ``--repeat`` interleaved passes, so drifts of the machine hit both. ``--precision`` runs the model
 in fp32 / bf16 instead of the checkpoint's (or preset's) ``train.precision``.
 
 ``--variant`` (a checkpoint's settings): every variant (plus ``default``, the checkpoint's
@@ -44,6 +48,7 @@ T ms/frame, add T ms/frame, reweight/add = X`` (the medians).
 
 from __future__ import annotations
 
+import sys
 import time
 from collections import namedtuple
 from collections.abc import Sequence
@@ -56,6 +61,7 @@ from tlnet.config import apply_inference_overrides, config_from_dict, make_confi
 from tlnet.data.dataset import KittiDataset
 from tlnet.evaluation import evaluate
 from tlnet.inference import load_model, to_objects
+from tlnet.model import roialign
 from tlnet.model.detector import TLNet, make_input
 from tlnet.timing import PartTimer
 
@@ -64,6 +70,7 @@ import common  # benchmarks/ is on sys.path when run as a script
 # what scoring a frame's detections needs of it; the images and inputs are not kept (holding
 # 400 frames' inputs, the script reached 8.5 GB beside two trainings and was killed for memory)
 Scored = namedtuple("Scored", "labels P2 image_size")
+FAST_MIN_BLOCK = roialign.MIN_BLOCK
 FUSIONS = ("reweight", "add")  # the two that --fusion-swap exchanges (same channels, no parameters)
 
 
@@ -169,6 +176,31 @@ def swap_fusion(model, inputs, repeat: int) -> dict:
     return times
 
 
+def set_fast_paths(model, on: bool) -> None:
+    """Switch the two exact shortcuts of inference: RoIAlign over the CPU threads
+    (tlnet.model.roialign) and the RPN regression on the rows NMS reads only
+    (TLNet.rpn_for_proposals). Off: torchvision's one-thread RoIAlign and the whole RPN head."""
+    roialign.MIN_BLOCK = FAST_MIN_BLOCK if on else sys.maxsize
+    if on:
+        model.__dict__.pop("rpn_for_proposals", None)
+    else:
+        model.rpn_for_proposals = model.run_rpn
+
+
+def compare_paths(model, inputs, repeat: int) -> dict:
+    """{"plain" | "fast": [breakdown of each pass]}: :func:`breakdown` with the shortcuts of
+    :func:`set_fast_paths` off and on, interleaved ``repeat`` times; they are on after."""
+    passes = {"plain": [], "fast": []}
+    try:
+        for _ in range(repeat):
+            for name in passes:
+                set_fast_paths(model, name == "fast")
+                passes[name].append(breakdown(model, inputs))
+    finally:
+        set_fast_paths(model, True)
+    return passes
+
+
 def parse_args(argv=None):
     ap = common.parser(__doc__)
     common.add_data(ap)
@@ -186,7 +218,10 @@ def parse_args(argv=None):
     common.add_classes(ap, "Car", "--variant: comma-separated classes scored (of the model's classes)")
     ap.add_argument("--fusion-swap", action="store_true", help="time reweighting against addition "
                     "on the same stereo checkpoint")
-    ap.add_argument("--repeat", type=int, default=3, help="--fusion-swap: interleaved timed passes (default 3)")
+    ap.add_argument("--plain-paths", action="store_true", help="--breakdown with the exact shortcuts of "
+                    "inference (threaded RoIAlign, RPN regression on the NMS rows) off and on, interleaved")
+    ap.add_argument("--repeat", type=int, default=3, help="--fusion-swap, --plain-paths: interleaved timed "
+                    "passes (default 3)")
     args = ap.parse_args(argv)
     if (args.variant or args.fusion_swap) and not args.checkpoint:
         ap.error("--variant and --fusion-swap need --checkpoint")
@@ -233,7 +268,15 @@ def main(argv=None) -> None:
           f"{np.mean(anchors):.0f}")
     print(f"inference {tot * 1000:.1f} ms/frame, backbone forward {bb * 1000:.1f} ms, "
           f"outside the backbone {100 * (tot - bb) / tot:.1f}%")
-    if args.breakdown:
+    if args.plain_paths:
+        passes = compare_paths(model, inputs, args.repeat)
+        med = {k: {part: 1000 * float(np.median([p[part] for p in v])) for part in v[0]} for k, v in passes.items()}
+        print(f"median of {args.repeat} interleaved passes, ms / frame\n| step | plain | fast |\n|---|---|---|")
+        for part in med["plain"]:
+            print(f"| {part} | {med['plain'][part]:.1f} | {med['fast'][part]:.1f} |")
+        out = {k: sum(v for part, v in m.items() if part != "backbone") for k, m in med.items()}
+        print(f"| outside the backbone | {out['plain']:.1f} | {out['fast']:.1f} |")
+    elif args.breakdown:
         parts = breakdown(model, inputs)
         print("| step | ms / frame | share |\n|---|---|---|")
         whole = sum(parts.values())

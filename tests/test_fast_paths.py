@@ -97,3 +97,100 @@ def test_training_with_a_worker_equals_training_without(scene, tmp_path):  # noq
     assert b["config"]["train"]["workers"] == 1
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
+
+
+def test_roi_blocks_by_hand():
+    from tlnet.model.roialign import MIN_BLOCK, blocks
+    assert blocks(10, 2) == [(0, 10)]  # too few for two threads
+    assert blocks(2 * MIN_BLOCK, 2) == [(0, MIN_BLOCK), (MIN_BLOCK, 2 * MIN_BLOCK)]
+    assert blocks(1001, 3) == [(0, 334), (334, 667), (667, 1001)]
+    assert blocks(1001, 1) == [(0, 1001)]
+    assert blocks(0, 4) == [(0, 0)]
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_threaded_roi_align_is_torchvisions_forward_and_backward(threads):
+    from torchvision.ops import roi_align as tv_roi_align
+
+    from tlnet.model.roialign import roi_align
+    g = torch.Generator().manual_seed(threads)
+    fmap = torch.randn(2, 3, 40, 90, generator=g)
+    n = 1500
+    x1, y1 = torch.rand(n, generator=g) * 80 - 5, torch.rand(n, generator=g) * 35 - 3
+    wh = torch.rand(n, 2, generator=g) * 20 + 0.5
+    rois = torch.stack([torch.randint(0, 2, (n,), generator=g).float(), x1, y1, x1 + wh[:, 0], y1 + wh[:, 1]], 1)
+    weights = torch.randn(n, 3, 5, 5, generator=g)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        a, b = fmap.clone().requires_grad_(), fmap.clone().requires_grad_()
+        out = roi_align(a, rois, 5, 2)
+        ref = tv_roi_align(b, rois, output_size=5, spatial_scale=1.0, sampling_ratio=2, aligned=True)
+        (out * weights).sum().backward()
+        (ref * weights).sum().backward()
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(out, ref)  # each RoI computed alone: bit for bit
+    assert a.grad.abs().max() > 0.1
+    torch.testing.assert_close(a.grad, b.grad, rtol=0, atol=1e-5)  # the blocks' sums: rounding only
+
+
+def test_pre_nms_rows_are_each_class_best_by_hand():
+    from tlnet.model.postprocess import pre_nms_rows
+    cfg = make_config("tiny").model
+    cfg.rpn_pre_nms = 2
+    p = np.array([0.9, 0.1, 0.8, 0.7, 0.95, 0.2, 0.3])
+    logits = torch.from_numpy(np.stack([np.zeros_like(p), np.log(p / (1 - p))], 1)).float()
+    assert pre_nms_rows(logits, None, cfg).tolist() == [0, 4]
+    labels = np.array([0, 0, 1, 1, 0, 1, 1])
+    assert pre_nms_rows(logits, labels, cfg).tolist() == [0, 2, 3, 4]  # class 0: rows 4, 0; class 1: 2, 3
+
+
+@pytest.mark.parametrize("classes", [("Car",), ("Car", "Pedestrian")])
+def test_rpn_for_proposals_gives_the_proposals_of_the_whole_head(classes):
+    from tlnet.model.postprocess import pre_nms_rows, proposals
+    cfg = make_config("tiny", mode="stereo").model
+    cfg.classes = classes
+    cfg.anchor_size = (1.53, 1.63, 3.88, 1.76, 0.66, 0.84)[: 3 * len(classes)]
+    cfg.rpn_pre_nms = 50
+    torch.manual_seed(0)
+    model = TLNet(cfg).eval()
+    rng = np.random.default_rng(1)
+    n = 400
+    anchors = np.stack([rng.uniform(-10, 10, n), np.full(n, 1.6), rng.uniform(5, 40, n), np.full(n, 1.5),
+                        np.full(n, 1.6), np.full(n, 3.9), rng.choice([0, np.pi / 2], n)], 1)
+    labels = rng.integers(0, len(classes), n)
+    x = torch.randn(n, cfg.rpn_channels, cfg.rpn_roi_size, cfg.rpn_roi_size) * 3
+    with torch.no_grad():
+        logits, deltas = model.run_rpn(x, labels)
+        fast_logits, fast_deltas = model.rpn_for_proposals(x, labels)
+    torch.testing.assert_close(fast_logits, logits, rtol=0, atol=0)
+    read = np.zeros(n, bool)
+    read[pre_nms_rows(logits, labels, cfg)] = True
+    assert read.sum() == 50 * len(classes)
+    assert torch.equal(fast_deltas[~read], torch.zeros(int((~read).sum()), 6))
+    torch.testing.assert_close(fast_deltas[read], deltas[read], rtol=0, atol=1e-5)
+    whole, fast = proposals(anchors, logits, deltas, cfg, labels), proposals(anchors, fast_logits, fast_deltas, cfg, labels)
+    assert len(whole[0]) == len(fast[0]) > 0
+    np.testing.assert_allclose(fast[0], whole[0], rtol=0, atol=1e-4)
+    np.testing.assert_array_equal(fast[2], whole[2])
+
+
+def test_threaded_roi_align_works_in_a_forked_child():
+    import multiprocessing as mp
+
+    from tlnet.model import roialign
+    torch.set_num_threads(2)  # the pool exists in the parent before the fork
+    fmap = torch.randn(1, 2, 20, 30)
+    rois = torch.tensor([[0, 1.0, 1.0, 9.0, 7.0]]).repeat(600, 1)
+    roialign.roi_align(fmap, rois, 3, 2)
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        out = pool.apply_async(_child_crop_sum, (fmap, rois)).get(timeout=60)
+    assert out == pytest.approx(float(roialign.roi_align(fmap, rois, 3, 2).sum()), rel=1e-6)
+
+
+def _child_crop_sum(fmap, rois):
+    from tlnet.model import roialign
+    torch.set_num_threads(2)
+    return float(roialign.roi_align(fmap, rois, 3, 2).sum())

@@ -297,6 +297,9 @@ class OnnxTLNet(TLNet):
     def run_rpn(self, x, labels) -> tuple:
         return tuple(self._run("rpn", x))
 
+    def rpn_for_proposals(self, x, labels) -> tuple:
+        return self.run_rpn(x, labels)  # one graph holds both branches
+
     def run_refine(self, x, geometry=None) -> tuple:
         return tuple(self._run("refine", list(x) + ([geometry] if geometry is not None else [])))
 

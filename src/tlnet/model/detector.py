@@ -33,7 +33,6 @@ from contextlib import nullcontext
 import numpy as np
 import torch
 from torch import nn
-from torchvision.ops import roi_align
 
 from ..config import ModelConfig, class_anchor_cap, class_sizes, class_stride
 from ..geometry import project_box3d_to_2d_torch
@@ -48,7 +47,9 @@ from .inputs import FrameInput, Targets, make_input, preprocess, stack_images, t
 from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import depth_jitter, refine_targets, rpn_targets, sample, sample_rpn
-from .postprocess import after_alignment, class_rows, nms_topk, proposals, refined_boxes, rescore, select
+from .postprocess import (after_alignment, class_rows, nms_topk, pre_nms_rows, proposals, refined_boxes, rescore,
+                          select)
+from .roialign import roi_align
 
 CELL = 32  # pool5 stride in input pixels
 
@@ -151,6 +152,19 @@ class TLNet(nn.Module):
         size says which class it looks for)."""
         return self.run_head(self.rpn, x)
 
+    def rpn_for_proposals(self, x: torch.Tensor, labels: np.ndarray) -> tuple:
+        """:meth:`run_rpn` as :func:`~tlnet.model.postprocess.proposals` reads it: the (A, 2)
+        logits of every anchor, and (A, 6) offsets on only the rows it decodes (each class's
+        best ``rpn_pre_nms``: :func:`~tlnet.model.postprocess.pre_nms_rows`), zero elsewhere.
+        At inference 10,000 anchors a frame reach the RPN and 2,000 are decoded, so the
+        regression branch skips four fifths of its rows; the proposals are the same."""
+        (logits,) = self.run_head(self.rpn.logits, x)
+        deltas = logits.new_zeros(len(logits), 6)
+        rows = torch.from_numpy(pre_nms_rows(logits, labels, self.cfg)).to(logits.device)
+        if len(rows):
+            deltas[rows] = self.run_head(self.rpn.offsets, x[rows])[0]
+        return logits, deltas
+
     def features(self, frames) -> tuple:
         """The CNN on a batch (a FrameInput or a list of them): (pool5, feature map, objectness
         logits (F, 2, H/32, W/32) float32 of the F frames' left images).
@@ -227,8 +241,7 @@ class TLNet(nn.Module):
         # float32 NCHW (a no-op for a map already converted by the caller; the CPU kernel would
         # make the NCHW copy anyway)
         fmap = fmap.float().contiguous()
-        crops = roi_align(fmap, rois.reshape(-1, 5), output_size=size * pool, spatial_scale=1.0,
-                          sampling_ratio=cfg.roi_sampling, aligned=True)
+        crops = roi_align(fmap, rois.reshape(-1, 5), size * pool, cfg.roi_sampling)
         if not self.stereo:
             return crops, None
         left, right = crops.split(rois.shape[1])
@@ -499,8 +512,8 @@ class TLNet(nn.Module):
             self.rpn.eval()
             try:
                 with torch.no_grad():
-                    logits, deltas = self.run_rpn(self.roi_features(rpn_map.detach(), None, inp, "rpn", rois),
-                                                  anchor_labels)
+                    logits, deltas = self.rpn_for_proposals(
+                        self.roi_features(rpn_map.detach(), None, inp, "rpn", rois), anchor_labels)
             finally:
                 self.rpn.train(rpn_mode)
         with self._part("proposals"):
@@ -541,7 +554,7 @@ class TLNet(nn.Module):
         with self._part("RPN RoIAlign (+ fusion)"):
             x = self.roi_features(rpn_map, anchors, inp, "rpn")
         with self._part("RPN head"):
-            logits, deltas = self.run_rpn(x, anchor_labels)
+            logits, deltas = self.rpn_for_proposals(x, anchor_labels)
         with self._part("RPN decoding + NMS + top K"):
             props, _, _ = proposals(anchors, logits, deltas, cfg, anchor_labels)
         if len(props) == 0:

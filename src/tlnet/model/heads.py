@@ -32,6 +32,14 @@ class RPNHead(nn.Module):
         x = x.flatten(1)
         return self.cls(x), self.reg(x)
 
+    def logits(self, x):
+        """The classification branch alone: (A, 2) logits."""
+        return (self.cls(x.flatten(1)),)
+
+    def offsets(self, x):
+        """The regression branch alone: (A, 6) offsets."""
+        return (self.reg(x.flatten(1)),)
+
 
 def box_geometry(boxes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
     """(N, GEOMETRY_FEATURES) float32: what a square RoI crop no longer shows of a box.

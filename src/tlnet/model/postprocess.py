@@ -53,10 +53,25 @@ def proposals(anchors: np.ndarray, logits: torch.Tensor, deltas: torch.Tensor, c
     return tuple(np.concatenate(parts) for parts in zip(*out))
 
 
-def _proposals_of(anchors: np.ndarray, scores: torch.Tensor, deltas: torch.Tensor, cfg: ModelConfig) -> tuple:
+def pre_nms_rows(logits: torch.Tensor, labels: np.ndarray | None, cfg: ModelConfig) -> np.ndarray:
+    """The rows of (A, 2) RPN logits whose offsets :func:`proposals` decodes: each class's
+    best ``rpn_pre_nms`` by score (sorted row indices). No other row's offsets are read, so
+    the regression branch need not run on them."""
+    scores = torch.softmax(logits.detach().float(), dim=1)[:, 1].cpu()
+    if labels is None or len(np.unique(labels)) <= 1:
+        return np.sort(_best(scores, cfg))
+    return np.sort(np.concatenate([rows[_best(scores[rows], cfg)]
+                                   for rows in (np.flatnonzero(labels == k) for k in np.unique(labels))]))
+
+
+def _best(scores: torch.Tensor, cfg: ModelConfig) -> np.ndarray:
     # NMS is quadratic: run it on the best rpn_pre_nms boxes only (as Faster R-CNN); decoding
     # is row by row, so only those rows are decoded
-    pre = torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms].numpy()
+    return torch.argsort(scores, descending=True, stable=True)[: cfg.rpn_pre_nms].numpy()
+
+
+def _proposals_of(anchors: np.ndarray, scores: torch.Tensor, deltas: torch.Tensor, cfg: ModelConfig) -> tuple:
+    pre = _best(scores, cfg)
     aa = decode_rpn(to_axis_aligned(anchors[pre]), deltas.detach()[torch.from_numpy(pre).to(deltas.device)]
                     .double().cpu().numpy())
     keep = nms_topk(torch.from_numpy(bev_extents(aa)).float(), scores[pre], cfg.rpn_nms_iou, cfg.rpn_topk).numpy()
