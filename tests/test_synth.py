@@ -484,3 +484,273 @@ def test_scenes_render_through_a_users_rig(tmp_path, capsys):
     with pytest.raises(TLNetError, match="not to the right"):
         generate_dataset(tmp_path / "bad", 1, width=w, height=h, progress=False,
                          rig={"P2": P3, "P3": P2, "camera_height": 1.2})
+
+
+# ----------------------------------------------------------------- scene styles (v1, v2)
+
+# sha256 (first 16 hex digits) of the left image's uint8 bytes, the right image's, and the label
+# file's text, of frames rendered by the c719c56 code (git archive c719c56 src, run with that
+# src on PYTHONPATH), before scene styles existed: v1 must stay bit-for-bit what it was. The
+# renderer's float math is elementwise numpy (and float32 casts), the same on any x86 CPU.
+V1_REFERENCE = {
+    (3, 0): ("f726170932f19d91", "6e97ad0045b94073", "55323c6c00fbee22"),
+    (11, 2): ("709b81faf87d16bd", "f19c266657dc81af", "fcf489eb0c496dd4"),
+    (5, 7): ("b0b2ed08e7387f8a", "b9133593951b478e", "bb4f25fa07bee306"),
+}
+
+
+def _digest(frame, tmp_path):
+    import hashlib
+
+    from tlnet.data.kitti import write_labels
+
+    path = tmp_path / "labels.txt"
+    write_labels(path, frame.labels)
+    return tuple(hashlib.sha256(b).hexdigest()[:16]
+                 for b in (frame.left.image.tobytes(), frame.right.image.tobytes(), path.read_bytes()))
+
+
+@pytest.mark.parametrize("seed,index", sorted(V1_REFERENCE))
+def test_v1_scenes_are_bit_for_bit_those_of_before(seed, index, tmp_path):
+    default = render_frame(index, seed=seed, width=W, height=H)
+    assert _digest(default, tmp_path) == V1_REFERENCE[(seed, index)]
+    named = render_frame(index, seed=seed, width=W, height=H, scenes="v1")
+    assert np.array_equal(named.left.image, default.left.image) and named.scene.style == "v1"
+
+
+def test_scenes_style_is_checked_plumbed_and_recorded(tmp_path, capsys):
+    import json
+
+    with pytest.raises(TLNetError, match="--scenes"):
+        render_frame(0, width=W, height=H, scenes="v3")
+    with pytest.raises(TLNetError, match="--scenes"):
+        generate_dataset(tmp_path / "bad", 1, width=64, height=32, progress=False, scenes="v3")
+    assert not (tmp_path / "bad").exists()
+    stats = generate_dataset(tmp_path / "v1", 1, width=64, height=32, workers=1, progress=False,
+                             contact_sheet=False)
+    assert stats["scenes"] == "v1"
+    out = tmp_path / "v2"
+    assert cli_main(["synth", "--out", str(out), "--frames", "2", "--width", str(W), "--height", str(H),
+                     "--workers", "1", "--no-progress", "--scenes", "v2"]) == 0
+    assert "scenes v2" in capsys.readouterr().out
+    assert json.loads((out / "stats.json").read_text())["scenes"] == "v2"
+    fr = KittiDataset(out, "trainval", stereo=True)[1]
+    mem = render_frame(1, seed=0, width=W, height=H, scenes="v2")
+    assert np.array_equal(fr.left, mem.left.image) and np.array_equal(fr.right, mem.right.image)
+    with pytest.raises(SystemExit):  # argparse refuses a style it does not know
+        cli_main(["synth", "--out", str(tmp_path / "x"), "--frames", "1", "--scenes", "v9"])
+    assert "invalid choice: 'v9'" in capsys.readouterr().err
+
+
+def test_v2_is_deterministic_per_seed_and_index(tmp_path):
+    a = render_frame(2, seed=9, width=W, height=H, scenes="v2")
+    b = render_frame(2, seed=9, width=W, height=H, scenes="v2")
+    assert np.array_equal(a.left.image, b.left.image) and np.array_equal(a.right.image, b.right.image)
+    assert a.labels.types == b.labels.types and np.array_equal(a.labels.boxes, b.labels.boxes)
+    assert not np.array_equal(a.left.image, render_frame(3, seed=9, width=W, height=H, scenes="v2").left.image)
+    assert not np.array_equal(a.left.image, render_frame(2, seed=10, width=W, height=H, scenes="v2").left.image)
+    # and v2 draws other scenes than v1 from the same (seed, index)
+    assert not np.array_equal(a.left.image, render_frame(2, seed=9, width=W, height=H).left.image)
+    one, two = tmp_path / "one", tmp_path / "two"
+    generate_dataset(one, 3, seed=9, width=W, height=H, workers=1, progress=False, scenes="v2")
+    generate_dataset(two, 3, seed=9, width=W, height=H, workers=2, progress=False, scenes="v2")
+    assert _files(one) == _files(two)
+
+
+def _rows(scene, tol_deg=3.0):
+    """Longest run of cars parked in a row along a kerb: heading along the road within
+    ``tol_deg``, centre within 2 m of the kerb, 0.2-2 m between bumpers."""
+    bg = scene.background
+    best = 0
+    for side in (-1, 1):
+        kerb = bg.road_x + side * bg.road_half
+        cars = sorted((o.box for o in scene.objects if o.type == "Car" and abs(o.box[0] - kerb) < 2.0
+                       and abs(np.cos(o.box[6])) < np.sin(np.radians(tol_deg))), key=lambda b: b[2])
+        run = 1
+        for a, b in zip(cars, cars[1:]):
+            gap = (b[2] - b[5] / 2) - (a[2] + a[5] / 2)
+            run = run + 1 if 0.2 < gap < 2.0 else 1
+            best = max(best, run)
+    return best
+
+
+def test_v2_parks_cars_in_rows_along_the_kerbs():
+    from tlnet.data.synth.generate import frame_rng
+    from tlnet.data.synth.scene import sample_scene
+    from tlnet.data.synth.street import sample_street_scene
+
+    P2 = make_calib(W, H)["P2"]
+    v2 = [_rows(sample_street_scene(frame_rng(4, i), P2, W, H)) for i in range(30)]
+    v1 = [_rows(sample_scene(frame_rng(4, i), P2, W, H)) for i in range(30)]
+    # a row of three or more in about a third of the frames; v1's random yaws make none
+    assert sum(r >= 3 for r in v2) >= 5 and max(v2) >= 4, v2
+    assert max(v1) < 3
+
+
+def _car_labels(scenes, n, seed=31, size=(414, 125)):
+    """(z, truncated, occluded) of the labelled cars of ``n`` frames, and the frames."""
+    rows, frames = [], []
+    for i in range(n):
+        fr = render_frame(i, seed=seed, width=size[0], height=size[1], scenes=scenes)
+        frames.append(fr)
+        for r, t in enumerate(fr.labels.types):
+            if t == "Car":
+                rows.append((fr.labels.boxes[r, 2], fr.labels.truncated[r], fr.labels.occluded[r]))
+    return np.array(rows), frames
+
+
+def test_v2_has_more_near_and_border_cut_cars_and_occlusion():
+    v1, _ = _car_labels("v1", 16)
+    v2, frames = _car_labels("v2", 16)
+    assert len(v2) > 2 * 16  # KITTI-like: a few cars per frame
+    near = lambda r: (r[:, 0] < 10).mean()  # noqa: E731
+    cut = lambda r: (r[:, 1] > 0.3).mean()  # noqa: E731
+    assert near(v2) > max(near(v1), 0.12) and cut(v2) > max(cut(v1), 0.08)
+    assert (v2[:, 2] >= 1).mean() > 0.2  # partly hidden: by rows, traffic and the occluders
+    # unlabelled occluders stand in every v2 street, and never get a label
+    assert sum(len(f.scene.occluders) for f in frames) > 3 * len(frames)
+    for f in frames:
+        assert all(t in ("Car", "Van", "Pedestrian", "Cyclist", "Misc", "DontCare") for t in f.labels.types)
+        assert set(f.label_index) <= set(range(len(f.scene.objects)))
+
+
+def test_v2_occluders_hide_labelled_cars_and_are_background():
+    from tlnet.data.synth.street import make_street_scene
+
+    car = [1.5, 0, 16.0, 1.5, 1.7, 4.2, -np.pi / 2]
+    alone = render_scene(make_street_scene(["Car"], [car]), W, H)
+    assert alone.labels.types == ["Car"] and alone.labels.occluded[0] == 0
+    # a hedge between the camera and the car, across the line of sight to its lower half
+    hedge = ("hedge", [0.9, 0, 8.0, 1.35, 0.8, 3.0, 0.0])
+    hidden = render_scene(make_street_scene(["Car"], [car], occluders=[hedge]), W, H)
+    assert hidden.left.coverage[0] == alone.left.coverage[0]  # same car, same pixels alone
+    assert 0.1 < hidden.visible_fraction[0] < 0.8 and hidden.labels.occluded[0] >= 1
+    # the hedge's pixels are background (-1) in the id buffers, nearer than the car behind
+    covered = (alone.left.ids == 0) & (hidden.left.ids == -1)
+    assert covered.sum() > 20 and (hidden.left.depth[covered] < 12.0).all()
+    with pytest.raises(ValueError, match="occluder kind"):
+        make_street_scene([], np.zeros((0, 7)), occluders=[("wall", [0, 0, 5, 1, 1, 1, 0])])
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_v2_boxes_cover_pixels_and_the_pair_is_consistent(index):
+    fr = render_frame(index, seed=17, width=W, height=H, scenes="v2")
+    boxes = fr.scene.boxes
+    assert fr.scene.style == "v2" and len(boxes)
+    assert np.allclose(boxes[:, 1], fr.scene.ground_y(boxes[:, 0], boxes[:, 2]))
+    for view, P in ((fr.left, fr.P2), (fr.right, fr.P3)):
+        unclipped, _ = project_box3d_to_2d(boxes, P)
+        for i in range(len(boxes)):
+            rows, cols = np.nonzero(view.ids == i)
+            if len(rows):  # every pixel of an object lies in its projected 3D box
+                x1, y1, x2, y2 = unclipped[i]
+                assert cols.min() >= x1 - 1e-3 and cols.max() <= x2 + 1e-3
+                assert rows.min() >= y1 - 1e-3 and rows.max() <= y2 + 1e-3
+    # each labelled car's box, projected into the right camera, holds that car's pixels there
+    right, _ = project_box3d_to_2d(boxes, fr.P3, (W, H))
+    for r, i in _labelled(fr):
+        rows, cols = np.nonzero(fr.right.ids == i)
+        assert len(rows) > 0
+        x1, y1, x2, y2 = right[i]
+        assert ((cols >= x1 - 1) & (cols <= x2 + 1) & (rows >= y1 - 1) & (rows <= y2 + 1)).all()
+        assert fr.labels.truncated[r] == pytest.approx(project_box3d_to_2d(boxes[i:i + 1], fr.P2, (W, H))[1][0])
+        assert fr.labels.occluded[r] == occlusion_level(fr.visible_fraction[i])
+    # per pixel: what the left view sees at depth z, the right view sees f b / z columns left,
+    # with the same colour (one photometric camera for both views; only noise and a 2 % gain differ)
+    f, b = fr.P2[0, 0], stereo_baseline(fr.P2, fr.P3)
+    rows, cols = np.nonzero(np.isfinite(fr.left.depth) & (fr.left.depth < 60))
+    target = np.round(cols - f * b / fr.left.depth[rows, cols]).astype(int)
+    ok = (target >= 0) & (target < W)
+    rows, cols, target = rows[ok], cols[ok], target[ok]
+    agree = fr.right.ids[rows, target] == fr.left.ids[rows, cols]
+    assert agree.mean() > 0.9
+    depth_ok = np.abs(fr.right.depth[rows, target] - fr.left.depth[rows, cols]) < 0.05 * fr.left.depth[rows, cols]
+    same = agree & depth_ok
+    lum = lambda im: im.astype(float) @ [0.299, 0.587, 0.114]  # noqa: E731
+    diff = np.abs(lum(fr.left.image)[rows[same], cols[same]] - lum(fr.right.image)[rows[same], target[same]])
+    assert np.median(diff) < 8.0
+
+
+def test_v2_clips_highlights_as_real_cameras_do():
+    def clipped(scenes):
+        return np.mean([(render_frame(i, seed=23, width=W, height=H, scenes=scenes).left.image.max(axis=2) >= 254)
+                        .mean() for i in range(8)])
+
+    v1, v2 = clipped("v1"), clipped("v2")
+    assert v2 > max(3 * v1, 0.03), (v1, v2)
+
+
+def test_v2_label_files_are_valid_kitti_lines(tmp_path):
+    from tlnet.data.synth import write_frame
+    from tlnet.evaluation.kitti import in_difficulty
+
+    seen = set()
+    for index in range(6):
+        fr = render_frame(index, seed=29, width=W, height=H, scenes="v2")
+        write_frame(tmp_path, f"{index:06d}", fr)
+        lines = (tmp_path / "training" / "label_2" / f"{index:06d}.txt").read_text().splitlines()
+        assert len(lines) == len(fr.labels.types)
+        types = [ln.split()[0] for ln in lines]
+        assert types == sorted(types, key=lambda t: t == "DontCare")  # DontCare last, as KITTI
+        for ln in lines:
+            tok = ln.split()
+            assert len(tok) == 15
+            typ, trunc, occ, alpha = tok[0], float(tok[1]), int(tok[2]), float(tok[3])
+            x1, y1, x2, y2, h, w, l, x, y, z, ry = map(float, tok[4:])
+            seen.add(typ)
+            assert 0 <= x1 <= x2 <= W - 1 and 0 <= y1 <= y2 <= H - 1
+            if typ == "DontCare":
+                assert (trunc, occ, alpha) == (-1.0, -1, -10.0) and tok[8:] == DONTCARE_TAIL
+                continue
+            assert typ in ("Car", "Van", "Pedestrian", "Cyclist", "Misc")
+            assert 0.0 <= trunc <= 1.0 and occ in (0, 1, 2) and -np.pi <= alpha <= np.pi + 0.01
+            assert min(h, w, l) > 0 and z > 0 and -np.pi - 0.01 <= ry <= np.pi + 0.01
+            # KITTI's difficulty rules apply as they are
+            assert in_difficulty(y2 - y1, occ, trunc, "hard") == (y2 - y1 > 25 and occ <= 2 and trunc <= 0.5)
+        back = read_labels(tmp_path / "training" / "label_2" / f"{index:06d}.txt")
+        assert back.types == fr.labels.types
+    assert "Car" in seen
+
+
+DONTCARE_TAIL = ["-1.00", "-1.00", "-1.00", "-1000.00", "-1000.00", "-1000.00", "-10.00"]
+
+
+def test_v2_curved_parts_intersect_analytically():
+    from tlnet.data.synth.shapes_v2 import cylinder_part, ellipsoid_part, intersect_quadric
+
+    # rays from (0, 0, -10) along +z, offset in x: a sphere of radius 2 at the origin
+    xs = np.array([0.0, 1.0, 1.9, 2.1])
+    dl = np.stack([np.zeros(4), np.zeros(4), np.ones(4)]).astype(np.float32)
+    sphere = ellipsoid_part((0, 0, 0), (2, 2, 2), "foliage")
+    for x, t_expect, hit_expect in zip(xs, 10 - np.sqrt(np.maximum(4 - xs ** 2, 0)), [1, 1, 1, 0]):
+        t, n, hit = intersect_quadric(sphere, np.array([x, 0.0, -10.0]), dl[:, :1])
+        assert bool(hit[0]) == bool(hit_expect)
+        if hit_expect:
+            assert t[0] == pytest.approx(t_expect, abs=1e-4)
+            np.testing.assert_allclose(n[0], [x / 2, 0, -np.sqrt(4 - x ** 2) / 2], atol=1e-5)
+    # a wheel: cylinder along b (axis 2) of radius 0.3 about (a, y) = (0, -0.3), b in [0.7, 0.9]
+    wheel = cylinder_part(2, (0.0, -0.3), 0.3, (0.7, 0.9), "tire")
+    assert np.allclose(wheel.lo, [-0.3, -0.6, 0.7]) and np.allclose(wheel.hi, [0.3, 0.0, 0.9])
+    t, n, hit = intersect_quadric(wheel, np.array([0.1, -0.3, 5.0]), np.array([[0.0], [0.0], [-1.0]], np.float32))
+    assert hit[0] and t[0] == pytest.approx(4.1, abs=1e-5) and np.allclose(n[0], [0, 0, 1])  # the cap
+    t, n, hit = intersect_quadric(wheel, np.array([-5.0, -0.3, 0.8]), np.array([[1.0], [0.0], [0.0]], np.float32))
+    assert hit[0] and t[0] == pytest.approx(4.7, abs=1e-5) and np.allclose(n[0], [-1, 0, 0])  # the tread
+    t, n, hit = intersect_quadric(wheel, np.array([-5.0, -0.3, 1.0]), np.array([[1.0], [0.0], [0.0]], np.float32))
+    assert not hit[0]  # beside the wheel
+
+
+def test_v2_camera_response_is_one_for_both_views():
+    from tlnet.data.synth.photo import blur3, develop, response_lut
+
+    lut = response_lut(2.2, 0.6)
+    assert lut[0] == 0 and lut[-1] == 255 and (np.diff(lut.astype(int)) >= 0).all()
+    flat = np.full((4, 5, 3), 0.3, np.float32)
+    assert np.allclose(blur3(flat.copy(), 0.2), 0.3)  # a blur keeps flat regions flat
+    cam = dict(exposure=1.0, gamma=2.0, contrast=0.5, saturation=1.2, white=np.ones(3), blur=0.1, read=0.0,
+               shot=0.0, vignette=0.0)
+    rad = np.random.default_rng(0).uniform(0, 2, (6 * 8, 3)).astype(np.float32)
+    zero = np.zeros(6 * 8 * 3, np.float32)
+    a, b = develop(rad.copy(), cam, 1.0, zero, 6, 8), develop(rad.copy(), cam, 1.0, zero, 6, 8)
+    assert np.array_equal(a, b)
+    white = develop(np.full((6 * 8, 3), 5.0, np.float32), cam, 1.0, zero, 6, 8)
+    assert (white == 255).all()  # over-exposed radiance clips at 255

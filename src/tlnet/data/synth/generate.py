@@ -35,8 +35,9 @@ from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, format_calib, format_plane, write_labels
 from .camera import KITTI_BASELINE, KITTI_HEIGHT, make_calib
 from .render import View, render_view
-from .scene import (COUNT_MEAN, KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, Scene, estimate_plane,
-                    sample_scene)
+from .scene import (COUNT_MEAN, KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, SCENE_STYLES, Scene,
+                    estimate_plane, sample_scene)
+from .street import sample_street_scene
 
 OCCLUSION_THRESHOLDS = (0.8, 0.4)  # visible fraction >= 0.8 -> 0, >= 0.4 -> 1, else 2
 DONTCARE_MAX_DEPTH = 65.0
@@ -149,19 +150,24 @@ def frame_rng(seed: int, index: int) -> np.random.Generator:
 def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375,
                  road_grade: float = KITTI_ROAD_GRADE, baseline: float = KITTI_BASELINE,
                  plane_error: float = KITTI_PLANE_ERROR, plane_tilt_error: float = 0.0,
-                 counts: dict | None = None, rig: dict | None = None) -> SynthFrame:
+                 counts: dict | None = None, rig: dict | None = None, scenes: str = "v1") -> SynthFrame:
     """Random frame ``index`` of the dataset with ``seed`` (same as ``tlnet synth`` writes).
 
-    The scene depends on (seed, index, road_grade, counts) only (``counts``: mean objects
-    per frame of some types, replacing ``COUNT_MEAN``'s; see :func:`sample_scene`):
+    The scene depends on (seed, index, road_grade, counts, scenes) only (``counts``: mean
+    objects per frame of some types, replacing ``COUNT_MEAN``'s; see :func:`sample_scene`):
     ``baseline`` moves the right camera, so the left image and the labels are the same
     for every baseline, and the
     plane estimate (``plane_error`` metres, ``plane_tilt_error`` degrees) is drawn from
-    a stream of its own, so it changes only ``planes/``.
+    a stream of its own, so it changes only ``planes/``. ``scenes``: the scene style,
+    "v1" (:func:`sample_scene`, the default, unchanged) or "v2"
+    (:func:`.street.sample_street_scene`).
     """
+    if scenes not in SCENE_STYLES:
+        raise TLNetError(f"--scenes must be one of {', '.join(SCENE_STYLES)}, got {scenes!r}")
     calib = make_calib(width, height, baseline) if rig is None else rig_calib(rig, width, height)
-    scene = sample_scene(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade, counts=counts,
-                         camera_height=1.65 if rig is None else rig["camera_height"])
+    sampler = sample_scene if scenes == "v1" else sample_street_scene
+    scene = sampler(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade, counts=counts,
+                    camera_height=1.65 if rig is None else rig["camera_height"])
     if plane_error > 0 or plane_tilt_error > 0:
         rng = np.random.default_rng([int(seed), int(index), PLANE_ERROR_STREAM])
         scene.plane_estimate = estimate_plane(scene.plane, rng, plane_error, plane_tilt_error)
@@ -210,9 +216,9 @@ def _label_summary(labels: Objects) -> list:
 
 
 def _work(job):
-    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts, rig = job
+    root, index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts, rig, scenes = job
     frame = render_frame(index, seed, width, height, road_grade, baseline, plane_error, plane_tilt_error, counts,
-                         rig)
+                         rig, scenes)
     write_frame(root, f"{index:06d}", frame)
     return index, _label_summary(frame.labels)
 
@@ -299,7 +305,8 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
                      height: int = 375, workers: int | None = None, force: bool = False,
                      progress: bool = True, contact_sheet: bool = True, road_grade: float = KITTI_ROAD_GRADE,
                      baseline: float = KITTI_BASELINE, plane_error: float = KITTI_PLANE_ERROR,
-                     plane_tilt_error: float = 0.0, counts: dict | None = None, rig: dict | None = None) -> dict:
+                     plane_tilt_error: float = 0.0, counts: dict | None = None, rig: dict | None = None,
+                     scenes: str = "v1") -> dict:
     """Write a synthetic stereo dataset in the KITTI object layout.
 
     Writes ``out/training/{image_2,image_3,calib,label_2,planes}/%06d.*``,
@@ -324,6 +331,9 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         rig: render through a user's rectified cameras instead of KITTI's: {"P2", "P3"
             (3 x 4 for this width and height), "camera_height" (metres)} (see
             :func:`rig_calib`); ``baseline`` is then the rig's own.
+        scenes: scene style, "v1" (default: the original scenes, unchanged) or "v2"
+            (:mod:`.street`: parked rows, occluders, HDR light and a camera response);
+            recorded in stats.json.
 
     Returns:
         The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
@@ -333,6 +343,8 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     """
     workers = _check_arguments(frames, val_fraction, width, height, workers, road_grade, baseline, plane_error,
                                plane_tilt_error)
+    if scenes not in SCENE_STYLES:
+        raise TLNetError(f"--scenes must be one of {', '.join(SCENE_STYLES)}, got {scenes!r}")
     counts = check_counts(counts)
     rig = _check_rig(rig, width, height)
     if rig is not None:
@@ -341,13 +353,13 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     _prepare_out(out, force)
     frames = int(frames)
     jobs = [(str(out), i, int(seed), int(width), int(height), float(road_grade), float(baseline),
-             float(plane_error), float(plane_tilt_error), counts, rig) for i in range(frames)]
+             float(plane_error), float(plane_tilt_error), counts, rig, scenes) for i in range(frames)]
     start = time.perf_counter()
     per_frame = _render_frames(jobs, workers, progress)
     seconds = time.perf_counter() - start
     ids, n_train = _write_splits(out, frames, val_fraction)
     stats = _write_stats(out, per_frame, width, height, int(seed), n_train, road_grade, baseline, plane_error,
-                         plane_tilt_error, counts)
+                         plane_tilt_error, counts, scenes)
     if rig is not None:
         stats["rig"] = rig
         atomic_write_text(out / "stats.json", json.dumps(stats, indent=2) + "\n")
@@ -444,9 +456,10 @@ def _write_splits(out: Path, frames: int, val_fraction: float) -> tuple:
 
 
 def _write_stats(out: Path, per_frame: list, width, height, seed: int, n_train: int, road_grade, baseline,
-                 plane_error, plane_tilt_error, counts) -> dict:
+                 plane_error, plane_tilt_error, counts, scenes: str = "v1") -> dict:
     """Write stats.json: :func:`summarise` plus the generator's settings; returns it."""
     stats = summarise(per_frame, width, height, seed, n_train)
+    stats["scenes"] = scenes
     stats["road_grade"] = float(road_grade)
     stats["baseline"] = round(float(baseline), 5)
     stats["plane_error"] = float(plane_error)
@@ -530,7 +543,7 @@ def make_contact_sheet(root, frame_ids, path, scale: float = 0.5) -> None:
 def format_stats(stats: dict) -> str:
     """Human-readable summary lines of :func:`generate_dataset`'s result."""
     lines = [f"frames: {stats['frames']} (train {stats['train']}, val {stats['val']}), "
-             f"{stats['width']}x{stats['height']}, seed {stats['seed']}"
+             f"{stats['width']}x{stats['height']}, seed {stats['seed']}, scenes {stats.get('scenes', 'v1')}"
              + (f", road grade sigma {stats['road_grade']}" if stats.get("road_grade") else ", flat roads")
              + (f", plane error {stats['plane_error']} m" if stats.get("plane_error") else ", exact planes")
              + (f" / {stats['plane_tilt_error']} deg" if stats.get("plane_tilt_error") else "")

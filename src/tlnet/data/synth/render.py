@@ -28,6 +28,7 @@ from ...geometry import project_box3d_to_2d
 from .camera import camera_center, pixel_rays
 from .scene import Scene
 from .shapes import CUTOUTS, MATERIALS
+from .shapes_v2 import intersect_quadric
 from .textures import MIP_LEVELS, sample, sample_mip, textures
 
 _RAY_CACHE: dict = {}
@@ -440,17 +441,28 @@ def _intersect(part, o, dl):
     return t_in, face, hit
 
 
-def _render_objects(scene: Scene, P, C, d, colour, depth, ids, width, height):
+def _render_objects(scene: Scene, P, C, d, colour, depth, ids, width, height, objects=None,
+                    labelled: bool = True, surface=None):
     """Z-buffered ray casting of every object part into colour/depth/ids (in place).
 
     Args:
         d: (3, H, W) float32 ray directions; colour (H*W, 3), depth (H*W,) and ids
             (H*W,) are flat views of the frame buffers. float32 is ample: at 70 m
             it resolves 5 micrometres, far below a pixel.
+        objects: the objects to cast (default ``scene.objects``; v2 passes its occluders).
+        labelled: False: the pixels these objects win get id -1 (unlabelled occluders).
+        surface: None (v1): colour = albedo * lambert. v2: a function
+            ``(albedo (P, 3), n_local (P, 3), (cos ry, sin ry), dirs (3, P) world rays,
+            part, dst (P,)) -> colour (P, 3)`` (its own lighting, reflections and
+            per-pixel bookkeeping).
+
+    Returns:
+        (len(objects),) pixels each object covers when rendered alone.
     """
     bg = scene.background
-    coverage = np.zeros(len(scene.objects), dtype=np.int64)
-    for oi, obj in enumerate(scene.objects):
+    objects = scene.objects if objects is None else objects
+    coverage = np.zeros(len(objects), dtype=np.int64)
+    for oi, obj in enumerate(objects):
         ry = float(obj.box[6])
         cr, sr = float(np.cos(ry)), float(np.sin(ry))
         R = _rot(ry)
@@ -472,7 +484,10 @@ def _render_objects(scene: Scene, P, C, d, colour, depth, ids, width, height):
             dw = d[:, v0:v1, u0:u1].reshape(3, -1)
             # world -> object frame: R_y(ry) transposed
             dl = np.stack([cr * dw[0] - sr * dw[2], dw[1], sr * dw[0] + cr * dw[2]])
-            t, face, hit = _intersect(part, o, dl)
+            if part.quadric is None:
+                t, face, hit = _intersect(part, o, dl)
+            else:  # a v2 curved part: its own normals per pixel
+                t, n_hit, hit = intersect_quadric(part, o, dl)
             if part.cutout is not None and hit.any():
                 hi = np.nonzero(hit)[0]
                 p = o32[None] + (t[hi, None] * dl[:, hi].T)
@@ -483,16 +498,19 @@ def _render_objects(scene: Scene, P, C, d, colour, depth, ids, width, height):
                 continue
             tc = t[closer]
             p = o32[None] + tc[:, None] * dl[:, closer].T
-            n_local = part.normals[face[closer]]
+            n_local = part.normals[face[closer]] if part.quadric is None else n_hit[closer]
             albedo = MATERIALS[part.material](p, n_local, part)
-            # object -> world normals: R_y(ry) @ n
-            n_world = np.stack([cr * n_local[:, 0] + sr * n_local[:, 2], n_local[:, 1],
-                                -sr * n_local[:, 0] + cr * n_local[:, 2]], axis=1)
-            light = _lambert(n_world, bg)
             dst = flat[closer]
-            colour[dst] = albedo * light[:, None]
+            if surface is None:
+                # object -> world normals: R_y(ry) @ n
+                n_world = np.stack([cr * n_local[:, 0] + sr * n_local[:, 2], n_local[:, 1],
+                                    -sr * n_local[:, 0] + cr * n_local[:, 2]], axis=1)
+                light = _lambert(n_world, bg)
+                colour[dst] = albedo * light[:, None]
+            else:
+                colour[dst] = surface(albedo, n_local, (cr, sr), dw[:, closer], part, dst)
             depth[dst] = tc
-            ids[dst] = oi
+            ids[dst] = oi if labelled else -1
         coverage[oi] = int(alone.sum())
     return coverage
 
@@ -522,6 +540,10 @@ def render_view(scene: Scene, P, width: int, height: int, view: int = 0) -> View
     Returns:
         :class:`View`.
     """
+    if scene.style == "v2":  # the v2 look (HDR light, occluders, a camera response): look.py
+        from .look import render_view_v2
+
+        return render_view_v2(scene, P, width, height, view)
     P = np.asarray(P, dtype=np.float64)
     C = camera_center(P)
     d32, d64 = _rays(P, width, height)

@@ -31,6 +31,8 @@ COUNT_MEAN = {"Car": 5.0, "Van": 0.4, "Pedestrian": 0.7, "Cyclist": 0.3, "Misc":
 DEPTH_RANGE = {"Car": (3.0, 70.0), "Van": (3.0, 70.0), "Pedestrian": (3.0, 50.0),
                "Cyclist": (3.0, 50.0), "Misc": (3.0, 45.0)}
 EMPTY_FRAME_P = 0.03  # extra frames with no objects at all (KITTI has a few)
+# "v1": the original scenes (bit-for-bit what they always were); "v2": street.sample_street_scene
+SCENE_STYLES = ("v1", "v2")
 BEV_MARGIN = 0.3  # metres of free space kept around every footprint
 
 
@@ -94,6 +96,12 @@ class Scene:
         plane_estimate: (4,) the plane written to ``planes/``: ``plane`` as a plane fit
             would estimate it, with a height (and optionally tilt) error
             (:func:`estimate_plane`); None: ``plane`` itself (an exact plane).
+        style: scene style, one of ``SCENE_STYLES``: "v1" (the original renderer) or "v2"
+            (:mod:`.street`: kerbside rows, occluders, HDR lighting, a camera response).
+        occluders: v2 only: :class:`SceneObject` that are rendered (and hide objects) but
+            are never labelled (poles, trees, hedges, fences); their pixels have id -1.
+        camera: v2 only: the photometric camera (:func:`.photo.develop`'s parameters),
+            the same for both views.
     """
 
     objects: list
@@ -105,6 +113,9 @@ class Scene:
     road_break: float = float("inf")
     road_grade: float = 0.0
     plane_estimate: np.ndarray | None = None
+    style: str = "v1"
+    occluders: list = field(default_factory=list)
+    camera: dict | None = None
 
     @property
     def written_plane(self) -> np.ndarray:

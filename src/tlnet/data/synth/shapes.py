@@ -38,6 +38,11 @@ class Part:
         params: material parameters (colours, geometry of details).
         cutout: optional name in ``CUTOUTS``: hit points where it returns False are
             holes (bicycle wheels with spokes).
+        quadric: None (a polytope, every v1 part), or a v2 curved part that the renderer
+            intersects analytically instead of by its half-spaces
+            (:func:`.shapes_v2.intersect_quadric`): ("ellipsoid", centre (3,), radii (3,))
+            or ("cylinder", axis (0, 1, 2), centre (2,) in the other two axes, radius,
+            (lo, hi) along the axis).
     """
 
     normals: np.ndarray
@@ -47,6 +52,7 @@ class Part:
     material: str
     params: dict = field(default_factory=dict)
     cutout: str | None = None
+    quadric: tuple | None = None
 
 
 def prism(poly, axes, extrude_axis, extent, material, params=None, cutout=None) -> Part:
