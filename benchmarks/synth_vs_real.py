@@ -3,8 +3,8 @@ ground planes are from its boxes (the error ``tlnet synth`` imitates), and a con
 each class's objects.
 
 Usage:
-    python benchmarks/synth_vs_real.py stats --data data/kl2k [--split val] [--frames 100]
-        [--real ../shared/data/kitti_samples]
+    python benchmarks/synth_vs_real.py stats --data data/kl2k [--also data/kl2k_v2 ...] [--split val]
+        [--frames 100] [--real ../shared/data/kitti_samples]
     python benchmarks/synth_vs_real.py planes [--root ../shared/data/kitti_samples/training]
         [--fit-break 8,35]
     python benchmarks/synth_vs_real.py crops --data data/kl2k --split val --out runs/class_crops.png \\
@@ -14,7 +14,10 @@ Usage:
 the left images (the real frames' labels are a test set and are not read): luminance mean,
 contrast, range and clipping, saturation, colour, sensor noise and gradient, mean ± std over
 frames, synthetic beside real; then the synthetic Car labels' scene (cars per frame against
-KITTI's published count, 2D height, depth, occlusion, truncation and position shares).
+KITTI's published count, 2D height, depth, occlusion, truncation and position shares). With
+``--also`` (repeatable) more synthetic datasets print beside ``--data``, each column named by
+its stats.json's scene style (e.g. v1 and v2 of ``tlnet synth --scenes``), with a real / that
+ratio column each.
 
 ``planes``: for every frame with a ``planes/`` file, each labelled object's bottom centre
 (the label's x, y, z) is measured against the plane: its signed height above it (positive:
@@ -196,39 +199,78 @@ def _label_rows(root: Path, ids) -> dict:
             "trunc": np.array(trunc), "u": np.array(u), "v": np.array(v)}
 
 
+def _dataset_name(root: Path, taken: set) -> str:
+    """A column name for a synthetic dataset: its stats.json's scene style (v1 when it has
+    none: written before styles existed), or the folder's name where two share one."""
+    import json
+
+    stats = root / "stats.json"
+    name = json.loads(stats.read_text()).get("scenes", "v1") if stats.is_file() else root.name
+    return name if name not in taken else f"{name} ({root.name})"
+
+
+def _shares(values, bins) -> list:
+    """Percent of ``values`` in each [lo, hi) of ``bins``."""
+    values = np.asarray(values)
+    return [100 * ((values >= lo) & (values < hi)).mean() if len(values) else float("nan") for lo, hi in bins]
+
+
+def _scene_rows(s: dict, width: int) -> list:
+    """(name, value text) rows of the scene statistics of :func:`_label_rows`' dict ``s``."""
+    rows = [("cars per frame", f"{s['n'] / max(s['frames'], 1):.2f}")]
+    for name, values, bins in (("2D height (px)", s["h"], H_BINS), ("depth (m)", s["z"], Z_BINS)):
+        for (lo, hi), p in zip(bins, _shares(values, bins)):
+            rows.append((f"{name} {lo:g}-{'' if hi > 1e8 else f'{hi:g}'}", f"{p:.0f} %"))
+    for k in range(3):
+        rows.append((f"occluded {k}", f"{100 * (s['occ'] == k).mean():.0f} %"))
+    rows.append(("truncated > 0", f"{100 * (s['trunc'] > 0).mean():.0f} %"))
+    rows.append(("truncated > 0.3", f"{100 * (s['trunc'] > 0.3).mean():.0f} %"))
+    for k, third in enumerate(("left", "middle", "right")):
+        rows.append((f"2D box centre in the {third} third",
+                     f"{100 * ((s['u'] >= k * width / 3) & (s['u'] < (k + 1) * width / 3)).mean():.0f} %"))
+    return rows
+
+
 def stats_report(args) -> None:
     """The ``stats`` subcommand (module docstring)."""
     from tlnet.data.kitti import load_image, read_split
 
-    synth = Path(args.data) / "training"
-    ids = read_split(Path(args.data) / "ImageSets" / f"{args.split}.txt")[: args.frames]
     real = Path(args.real) / "training" if (Path(args.real) / "training").is_dir() else Path(args.real)
     real_ids = sorted(p.stem for p in (real / "image_2").glob("*.png"))
     if not real_ids:
         raise SystemExit(f"no real images under {real}/image_2")
-    print(f"image statistics (left images, pixels only): {len(ids)} synthetic frames of {args.data} "
-          f"against {len(real_ids)} real frames of {real}; mean ± std over frames")
-    per = {"synthetic": [image_stats(load_image(synth / "image_2" / f"{i}.png")) for i in ids],
-           "real": [image_stats(load_image(real / "image_2" / f"{i}.png")) for i in real_ids]}
-    print(f"| statistic | synthetic | real | real / synthetic |\n|---|---|---|---|")
-    for key in per["real"][0]:
-        a = np.array([d[key] for d in per["synthetic"]])
-        b = np.array([d[key] for d in per["real"]])
-        ratio = b.mean() / a.mean() if abs(a.mean()) > 1e-9 else float("nan")
-        print(f"| {key} | {a.mean():.2f} ± {a.std():.2f} | {b.mean():.2f} ± {b.std():.2f} | {ratio:.2f} |")
-    s = _label_rows(synth, ids)
-    print(f"\nscene statistics of the synthetic Car labels ({s['n']} cars in {s['frames']} frames), against the "
-          "published KITTI counts (kitti_classes.md); the real frames' labels are a test set and are not read")
-    print(f"cars per frame: synthetic {s['n'] / max(s['frames'], 1):.2f}, KITTI {KITTI_PER_FRAME['Car']:.2f}")
-    for name, values, bins in (("2D height (px)", s["h"], H_BINS), ("depth (m)", s["z"], Z_BINS)):
-        shares = [100 * ((values >= lo) & (values < hi)).mean() for lo, hi in bins]
-        print(f"{name}: " + ", ".join(f"{lo:g}-{'' if hi > 1e8 else f'{hi:g}'} {p:.0f} %"
-                                      for (lo, hi), p in zip(bins, shares)))
-    print("occlusion 0 / 1 / 2 / 3: " + " / ".join(f"{100 * (s['occ'] == k).mean():.0f} %" for k in range(4)))
-    print(f"truncated > 0: {100 * (s['trunc'] > 0).mean():.0f} %, > 0.3: {100 * (s['trunc'] > 0.3).mean():.0f} %")
-    w = load_image(synth / "image_2" / f"{ids[0]}.png").shape[1]
-    print("2D box centre across the image (thirds, left to right): "
-          + " / ".join(f"{100 * ((s['u'] >= k * w / 3) & (s['u'] < (k + 1) * w / 3)).mean():.0f} %" for k in range(3)))
+    sets = {}  # column name -> (training folder, frame ids)
+    for data in [args.data, *args.also]:
+        ids = read_split(Path(data) / "ImageSets" / f"{args.split}.txt")[: args.frames]
+        sets[_dataset_name(Path(data), set(sets))] = (Path(data) / "training", ids)
+    names = list(sets)
+    print("image statistics (left images, pixels only): " + ", ".join(
+        f"{len(ids)} synthetic frames of {folder.parent} ({name})" for name, (folder, ids) in sets.items())
+        + f" against {len(real_ids)} real frames of {real}; mean ± std over frames")
+    per = {name: [image_stats(load_image(folder / "image_2" / f"{i}.png")) for i in ids]
+           for name, (folder, ids) in sets.items()}
+    real_stats = [image_stats(load_image(real / "image_2" / f"{i}.png")) for i in real_ids]
+    print("| statistic | " + " | ".join(names) + " | real | " + " | ".join(f"real / {n}" for n in names) + " |")
+    print("|---" * (2 * len(names) + 2) + "|")
+    for key in real_stats[0]:
+        b = np.array([d[key] for d in real_stats])
+        cells, ratios = [], []
+        for name in names:
+            a = np.array([d[key] for d in per[name]])
+            cells.append(f"{a.mean():.2f} ± {a.std():.2f}")
+            ratios.append(f"{b.mean() / a.mean():.2f}" if abs(a.mean()) > 1e-9 else "nan")
+        print(f"| {key} | " + " | ".join(cells) + f" | {b.mean():.2f} ± {b.std():.2f} | " + " | ".join(ratios) + " |")
+    scenes = {name: _label_rows(folder, ids) for name, (folder, ids) in sets.items()}
+    print("\nscene statistics of the synthetic Car labels (" + ", ".join(
+        f"{name}: {s['n']} cars in {s['frames']} frames" for name, s in scenes.items())
+        + "), against the published KITTI counts (kitti_classes.md); the real frames' labels are a test set "
+        "and are not read")
+    widths = {name: load_image(folder / "image_2" / f"{ids[0]}.png").shape[1] for name, (folder, ids) in sets.items()}
+    table = {name: _scene_rows(s, widths[name]) for name, s in scenes.items()}
+    print("| statistic | " + " | ".join(names) + " | KITTI |\n" + "|---" * (len(names) + 2) + "|")
+    for k, (row, _) in enumerate(table[names[0]]):
+        kitti = f"{KITTI_PER_FRAME['Car']:.2f}" if row == "cars per frame" else ""
+        print(f"| {row} | " + " | ".join(table[name][k][1] for name in names) + f" | {kitti} |")
 
 
 def parse_args(argv=None):
@@ -252,6 +294,9 @@ def parse_args(argv=None):
     common.add_data(st)
     common.add_split(st, "val")
     common.add_frames(st, 100)
+    st.add_argument("--also", action="append", default=[], metavar="DATA",
+                    help="another synthetic dataset to print beside --data (repeatable), e.g. the v2 scenes of "
+                         "the same seed")
     st.add_argument("--real", default="../shared/data/kitti_samples", help="a KITTI folder of real frames")
     args = ap.parse_args(argv)
     if args.command == "planes" and len(args.fit_break) != 2:

@@ -754,3 +754,42 @@ def test_v2_camera_response_is_one_for_both_views():
     assert np.array_equal(a, b)
     white = develop(np.full((6 * 8, 3), 5.0, np.float32), cam, 1.0, zero, 6, 8)
     assert (white == 255).all()  # over-exposed radiance clips at 255
+
+
+def test_synth_vs_real_prints_v1_and_v2_side_by_side(dataset, tmp_path, capsys):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))  # the script imports benchmarks/common.py, as when run
+    try:
+        spec = importlib.util.spec_from_file_location("synth_vs_real", bench / "synth_vs_real.py")
+        svr = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(svr)
+    finally:
+        sys.path.remove(str(bench))
+    root, _ = dataset
+    v2 = tmp_path / "v2"
+    generate_dataset(v2, 2, seed=3, width=W, height=H, workers=1, progress=False, contact_sheet=False, scenes="v2")
+    # a synthetic folder stands in for the real frames: only the layout matters here
+    svr.main(["stats", "--data", str(root), "--also", str(v2), "--split", "trainval", "--real", str(root)])
+    out = capsys.readouterr().out.splitlines()
+    assert "| statistic | v1 | v2 | real | real / v1 | real / v2 |" in out
+    assert "| statistic | v1 | v2 | KITTI |" in out
+    cars = next(line for line in out if line.startswith("| cars per frame |")).split("|")
+    assert len(cars) == 6 and cars[4].strip() == "3.84"
+
+
+def test_v2_object_counts_scale_the_street_s_draws():
+    from tlnet.data.synth.generate import frame_rng
+    from tlnet.data.synth.street import sample_street_scene
+
+    P2 = make_calib(W, H)["P2"]
+
+    def tally(counts, typ):
+        return sum(o.type == typ for i in range(30)
+                   for o in sample_street_scene(frame_rng(7, i), P2, W, H, counts=counts).objects)
+
+    assert tally({"Car": 0.0}, "Car") == 0 < tally(None, "Car") < tally({"Car": 10.0}, "Car")
+    assert tally({"Pedestrian": 2.1}, "Pedestrian") > 2 * tally(None, "Pedestrian") > 0

@@ -117,7 +117,7 @@ def sample_street(rng) -> Street:
     kind = STREET_KINDS[int(rng.choice(len(STREET_KINDS), p=STREET_P))]
     lanes = {"residential": int(rng.integers(1, 3)), "urban": int(rng.integers(2, 5)), "open": 2}[kind]
     lane_w = rng.uniform(3.1, 3.7) if kind == "open" else rng.uniform(2.9, 3.5)
-    park_p = {"residential": 0.65, "urban": 0.4, "open": 0.05}[kind]
+    park_p = {"residential": 0.6, "urban": 0.35, "open": 0.05}[kind]
     park = tuple(float(rng.uniform(2.0, 2.5)) if rng.uniform() < park_p else 0.0 for _ in range(2))
     # right-hand traffic: the camera drives in a lane of the right half, now and then another
     lane = int(rng.integers(lanes // 2, lanes)) if rng.uniform() < 0.85 else int(rng.integers(0, lanes))
@@ -164,7 +164,8 @@ def sample_street(rng) -> Street:
         ambient=rng.uniform(0.55, 0.75) if overcast else rng.uniform(0.12, 0.26),
         tex_offset=rng.uniform(0, 256, 4),
         kind=kind, lanes=lanes, drive=drive, park=park, pave=pave, front=front, centre_line=centre,
-        edge_lines=bool(rng.uniform() < 0.5), zebra=float(rng.uniform(8.0, 45.0)) if rng.uniform() < 0.1 else float("inf"),
+        edge_lines=bool(rng.uniform() < 0.5),
+        zebra=float(rng.uniform(8.0, 45.0)) if rng.uniform() < 0.1 else float("inf"),
         seams=rng.uniform(0.0, 1.0), paver=float(rng.choice([0.1, 0.2, 0.3, 0.4])),
         sky_gain=rng.uniform(3.0, 6.0) if overcast else rng.uniform(2.4, 5.0), haze=rng.uniform(0.1, 0.35),
     )
@@ -246,11 +247,11 @@ def _parked_rows(rng, bg: Street, ground: _Ground, counts, objects: list, occlud
         if bg.park[i] <= 0:
             continue
         kerb = bg.kerb_x(side)
-        occupancy = min(rng.uniform(0.5, 0.9) * car_k, 1.0)
+        occupancy = min(rng.uniform(0.4, 0.8) * car_k, 1.0)
         forward_p = 0.85 if side > 0 else 0.45  # right-hand traffic parks facing the traffic's way
         on_pavement = rng.uniform() < 0.15
         z = rng.uniform(-6.0, 4.0)
-        z_end = rng.uniform(8.0, 40.0) if rng.uniform() < 0.75 else rng.uniform(40.0, 70.0)
+        z_end = rng.uniform(8.0, 40.0) if rng.uniform() < 0.6 else rng.uniform(40.0, 75.0)
         while z < z_end:
             if rng.uniform() < 0.1:
                 gap = rng.uniform(3.0, 10.0)
@@ -291,7 +292,7 @@ def _kerbside(rng, bg: Street, ground: _Ground, counts, objects: list, occluders
     car_k = _scale(counts, "Car")
     for i, side in enumerate((-1, 1)):
         depth = bg.front[i]
-        if depth < 5.0 or rng.uniform() >= 0.25:
+        if depth < 5.0 or rng.uniform() >= 0.2:
             continue
         line = bg.property_x(side)
         n = int(rng.integers(1, 5))
@@ -331,14 +332,14 @@ def _traffic(rng, bg: Street, P2, width: int, ground: _Ground, counts, objects: 
     border, 3.5-9 m ahead (a border-cut, near car)."""
     car_k, van_k = _scale(counts, "Car"), _scale(counts, "Van")
     f, cx, tx = P2[0, 0], P2[0, 2], P2[0, 3]
-    mean = {"residential": 0.2, "urban": 0.7, "open": 0.8}[bg.kind]
+    mean = {"residential": 0.25, "urban": 0.8, "open": 1.0}[bg.kind]
     n_car, n_van = int(rng.poisson(mean * car_k)), int(rng.poisson(0.12 * van_k))
     for typ in ["Car"] * n_car + ["Van"] * n_van:
         h, w, l = sample_size(rng, typ)
         for _ in range(10):
             lane = int(rng.integers(0, bg.lanes))
             forward = lane >= bg.lanes // 2 or bg.lanes == 1
-            z = rng.uniform(4.0, 14.0) if rng.uniform() < 0.3 else rng.uniform(12.0, 80.0)
+            z = rng.uniform(4.0, 14.0) if rng.uniform() < 0.2 else rng.uniform(15.0, 80.0)
             x = bg.drive[0] + (lane + 0.5) * bg.lane_w + float(np.clip(rng.normal(0.0, 0.25), -0.6, 0.6))
             box = [x, 0.0, z, h, w, l, _along(rng, forward, 1.5, 5.0)]
             if ground.take(box, 0.5):
