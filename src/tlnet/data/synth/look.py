@@ -5,7 +5,7 @@ objects' slab tests) and changes what the pixels receive:
 
 * radiance, not display values: an HDR sky (``Street.sky_gain``), a strong sun against a
   weak ambient term; :mod:`.photo` turns it into 8 bits (exposure, clipping, response);
-* surfaces with more fine detail: asphalt grain and aggregate, sealed joints, gutters,
+* surfaces with more fine detail: asphalt grain and aggregate, sealed joints, cracks, gutters,
   kerbstones, pavers, lawns and driveways; facades with bricks, framed and reflecting
   windows, shop fronts, roofs; a dark, textured tree line;
 * shadows: of objects and occluders on the road (crowns dappled, fences half), and of the
@@ -152,7 +152,7 @@ def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, sunf, gx
 def ground_albedo(gx, gz, lod, bg) -> np.ndarray:
     """Albedo (P, 3) float32 of ground points (gx, gz) (P,) at mip levels ``lod`` (P,).
 
-    Road: asphalt grain (5 cm) and aggregate (2 cm), blotches, sealed joints, lane markings
+    Road: asphalt grain (5 cm) and aggregate (2 cm), blotches, sealed joints and cracks, lane markings
     (dashed dividers, the centre line, edge lines, a zebra), a gutter at each kerb. Beyond
     the kerbs: kerbstones, pavers with joints (or a grass verge), then lawns and paved
     driveways in front of the houses.
@@ -196,6 +196,12 @@ def _asphalt(bg, gx, gz, lod, fine, blotch, near_lod, o, col, idx, gutter):
     if bg.seams > 0.5:
         seam = near_lod & (np.abs(across - 0.45) < 0.02 * (1 + lod))
         shade[seam] *= np.float32(1.1 - 0.4 * bg.seams)
+        # and cracks near the camera where the surface is worn: thin curves along the zero
+        # crossings of a smoothly interpolated noise (nearest texels would draw staircases)
+        r = np.nonzero((lod <= 1) & (blotch > 0.9 - bg.seams))[0]
+        if len(r):
+            cn = _bilinear(tex_mid(), gx[r] * 3.0 + o[3], gz[r] * 3.0 + o[2])
+            shade[r[np.abs(cn) < 0.006]] *= np.float32(0.5)
     span = np.float32(bg.lanes * bg.lane_w)
     maybe = near.copy()  # the few points a marking can cover: test those only
     if bg.edge_lines:
@@ -226,6 +232,20 @@ def _asphalt(bg, gx, gz, lod, fine, blotch, near_lod, o, col, idx, gutter):
         shade[g[joint]] *= 0.6
     col[idx] = c
     return shade
+
+
+def tex_mid() -> np.ndarray:
+    """The shared mid-frequency texture (TEX, TEX)."""
+    return textures()["mid"]
+
+
+def _bilinear(tex, u, v) -> np.ndarray:
+    """Bilinear lookup (P,) of a (TEX, TEX) texture at texel coordinates (u, v), wrapping."""
+    fu, fv = np.floor(u), np.floor(v)
+    a, b = u - fu, v - fv
+    s00, s10 = sample(tex, fu, fv), sample(tex, fu + 1.0, fv)
+    s01, s11 = sample(tex, fu, fv + 1.0), sample(tex, fu + 1.0, fv + 1.0)
+    return (s00 * (1 - a) + s10 * a) * (1 - b) + (s01 * (1 - a) + s11 * a) * b
 
 
 def _kerbside(bg, i, side, e, gx, gz, fine, blotch, near_lod, o, col, idx):
