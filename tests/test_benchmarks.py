@@ -501,3 +501,30 @@ def test_roi_align_rebuilds_match_torchvision_inside_outside_and_at_the_edges():
         out.backward(grad)
         torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(f2.grad, f1.grad, atol=1e-5, rtol=1e-5)
+
+
+def test_inference_cost_plain_paths_switch_both_shortcuts_and_restore_them():
+    import torch
+
+    from tlnet.config import make_config
+    from tlnet.model import roialign
+    from tlnet.model.detector import TLNet
+    ic = _load("inference_cost")
+    model = TLNet(make_config("tiny", mode="stereo").model).eval()
+    fast = model.rpn_for_proposals
+    seen = []
+
+    def fake_breakdown(m, inputs):  # what compare_paths runs each pass with
+        seen.append((roialign.MIN_BLOCK, m.rpn_for_proposals == m.run_rpn))
+        return {"backbone": 1.0, "RPN head": 2.0}
+
+    real, ic.breakdown = ic.breakdown, fake_breakdown
+    try:
+        passes = ic.compare_paths(model, [], repeat=2)
+    finally:
+        ic.breakdown = real
+    assert seen == [(sys.maxsize, True), (ic.FAST_MIN_BLOCK, False)] * 2  # plain, fast, interleaved
+    assert sorted(passes) == ["fast", "plain"] and all(len(v) == 2 for v in passes.values())
+    assert roialign.MIN_BLOCK == ic.FAST_MIN_BLOCK and model.rpn_for_proposals == fast  # restored
+    x = torch.randn(5, model.cfg.rpn_channels, model.cfg.rpn_roi_size, model.cfg.rpn_roi_size)
+    assert model.rpn_for_proposals(x, np.zeros(5, np.int64))[1].shape == (5, 6)

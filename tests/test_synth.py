@@ -488,32 +488,34 @@ def test_scenes_render_through_a_users_rig(tmp_path, capsys):
 
 # ----------------------------------------------------------------- scene styles (v1, v2)
 
-# sha256 (first 16 hex digits) of the left image's uint8 bytes, the right image's, and the label
-# file's text, of frames rendered by the c719c56 code (git archive c719c56 src, run with that
-# src on PYTHONPATH), before scene styles existed: v1 must stay bit-for-bit what it was. The
-# renderer's float math is elementwise numpy (and float32 casts), the same on any x86 CPU.
+# v1 frames must stay what they were before scene styles existed. Per (seed, index): the left
+# and right images' mean grey level, the left image's mean horizontal gradient, the object
+# count and the sum of the labels' (x, y, z) at 2 decimals, of 320x96 frames rendered by the
+# c719c56 code (git archive c719c56 src; byte-identical to today's v1 on the EPYC). Numpy's
+# vectorised exp, log and sin may differ in their last bit between CPUs and move a pixel by
+# one grey level, so the images are compared within 0.02 grey levels, far below what any
+# change to the scene draws or the renderer moves (a whole frame's worth).
 V1_REFERENCE = {
-    (3, 0): ("f726170932f19d91", "6e97ad0045b94073", "55323c6c00fbee22"),
-    (11, 2): ("709b81faf87d16bd", "f19c266657dc81af", "fcf489eb0c496dd4"),
-    (5, 7): ("b0b2ed08e7387f8a", "b9133593951b478e", "bb4f25fa07bee306"),
+    (3, 0): (78.211, 81.837, 6.754, 3, 80.71),
+    (5, 7): (95.717, 97.453, 5.263, 6, -2782.53),
+    (11, 2): (71.147, 71.838, 6.754, 7, 243.07),
 }
 
 
-def _digest(frame, tmp_path):
-    import hashlib
-
-    from tlnet.data.kitti import write_labels
-
-    path = tmp_path / "labels.txt"
-    write_labels(path, frame.labels)
-    return tuple(hashlib.sha256(b).hexdigest()[:16]
-                 for b in (frame.left.image.tobytes(), frame.right.image.tobytes(), path.read_bytes()))
+def _fingerprint(frame) -> tuple:
+    left, right = frame.left.image.astype(np.float64), frame.right.image.astype(np.float64)
+    lab = frame.labels
+    return (left.mean(), right.mean(), np.abs(np.diff(left, axis=1)).mean(), len(lab.types),
+            float(np.round(lab.boxes[:, :3], 2).sum()))
 
 
 @pytest.mark.parametrize("seed,index", sorted(V1_REFERENCE))
-def test_v1_scenes_are_bit_for_bit_those_of_before(seed, index, tmp_path):
+def test_v1_scenes_are_those_of_before(seed, index):
     default = render_frame(index, seed=seed, width=W, height=H)
-    assert _digest(default, tmp_path) == V1_REFERENCE[(seed, index)]
+    got, ref = _fingerprint(default), V1_REFERENCE[(seed, index)]
+    np.testing.assert_allclose(got[:3], ref[:3], rtol=0, atol=0.02)
+    assert got[3] == ref[3]
+    assert got[4] == pytest.approx(ref[4], abs=0.05)
     named = render_frame(index, seed=seed, width=W, height=H, scenes="v1")
     assert np.array_equal(named.left.image, default.left.image) and named.scene.style == "v1"
 
