@@ -130,9 +130,10 @@ def test_threaded_roi_align_is_torchvisions_forward_and_backward(threads):
         (ref * weights).sum().backward()
     finally:
         torch.set_num_threads(before)
+    assert ("_BlockRoIAlign" in out.grad_fn.name()) == (threads > 1)  # the blocks ran, or did not
     assert torch.equal(out, ref)  # each RoI computed alone: bit for bit
     assert a.grad.abs().max() > 0.1
-    torch.testing.assert_close(a.grad, b.grad, rtol=0, atol=1e-5)  # the blocks' sums: rounding only
+    assert torch.equal(a.grad, b.grad)  # torchvision's own backward, one call
 
 
 def test_pre_nms_rows_are_each_class_best_by_hand():
@@ -180,13 +181,17 @@ def test_threaded_roi_align_works_in_a_forked_child():
     import multiprocessing as mp
 
     from tlnet.model import roialign
+    before = torch.get_num_threads()
     torch.set_num_threads(2)  # the pool exists in the parent before the fork
-    fmap = torch.randn(1, 2, 20, 30)
-    rois = torch.tensor([[0, 1.0, 1.0, 9.0, 7.0]]).repeat(600, 1)
-    roialign.roi_align(fmap, rois, 3, 2)
-    ctx = mp.get_context("fork")
-    with ctx.Pool(1) as pool:
-        out = pool.apply_async(_child_crop_sum, (fmap, rois)).get(timeout=60)
+    try:
+        fmap = torch.randn(1, 2, 20, 30)
+        rois = torch.tensor([[0, 1.0, 1.0, 9.0, 7.0]]).repeat(600, 1)
+        roialign.roi_align(fmap, rois, 3, 2)
+        ctx = mp.get_context("fork")
+        with ctx.Pool(1) as pool:
+            out = pool.apply_async(_child_crop_sum, (fmap, rois)).get(timeout=60)
+    finally:
+        torch.set_num_threads(before)
     assert out == pytest.approx(float(roialign.roi_align(fmap, rois, 3, 2).sum()), rel=1e-6)
 
 
@@ -194,3 +199,31 @@ def _child_crop_sum(fmap, rois):
     from tlnet.model import roialign
     torch.set_num_threads(2)
     return float(roialign.roi_align(fmap, rois, 3, 2).sum())
+
+
+def test_detections_are_the_same_with_the_shortcuts_off(scene):  # noqa: F811
+    from tlnet.model import roialign
+    cfg = make_config("tiny", mode="stereo").model
+    cfg.rpn_pre_nms = 40  # a real subset of the anchors is decoded
+    cfg.score_threshold = 0.0
+    torch.manual_seed(0)
+    model = TLNet(cfg).eval()
+    inp = make_input(KittiDataset(scene, "train", stereo=True)[0], cfg)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        fast = model.predict(inp)
+        plain_block, roialign.MIN_BLOCK = roialign.MIN_BLOCK, 10 ** 9
+        model.rpn_for_proposals = model.run_rpn
+        try:
+            plain = model.predict(inp)
+        finally:
+            roialign.MIN_BLOCK = plain_block
+            del model.rpn_for_proposals
+    finally:
+        torch.set_num_threads(before)
+    assert fast["num_anchors"] > 2 * cfg.rpn_pre_nms and len(fast["proposals"]) > 0
+    np.testing.assert_allclose(fast["proposals"], plain["proposals"], rtol=0, atol=1e-4)
+    assert len(fast["boxes"]) == len(plain["boxes"]) > 0
+    np.testing.assert_allclose(fast["boxes"], plain["boxes"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(fast["scores"], plain["scores"], rtol=0, atol=1e-5)
