@@ -25,9 +25,10 @@ import numpy as np
 
 from ...geometry import project_box3d_to_2d
 from .camera import camera_center
+from . import render
 from .photo import develop
 from .render import (View, _hit_walls, _lambert, _py_floats, _rays, _render_objects, _road_hit, _sensor_noise,
-                     _skyline, d_f)
+                     _skyline)
 from .scene import Scene
 from .textures import MIP_LEVELS, sample, sample_mip, textures
 
@@ -128,25 +129,11 @@ def _shade_sky(bg, dx, dy, dz, which, colour) -> None:
 
 
 def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, sunf, gx, gz) -> None:
-    """Ground pixels (``which`` 0): v2 albedo (:func:`ground_albedo`) times the road's light;
-    also fills the ground hit (gx, gz) and the sun share."""
-    m = np.nonzero(which == 0)[0]
-    if not len(m):
-        return
-    bg = scene.background
-    a, b, c, _ = _py_floats(scene.plane)
-    cx_, _, cz_ = _py_floats(C)
-    tm = t[m]
-    gx[m] = cx_ + tm * dx[m]
-    gz[m] = cz_ + tm * dz[m]
-    dn2 = dx[m] ** 2 + dy[m] ** 2 + dz[m] ** 2
-    # texel footprint of a pixel on the road (grazing rays cover more) -> mip level
-    foot = tm * dn2 * np.float32(20.0 / d_f(scene, d)) / np.abs(nd[m])
-    lod = np.clip(np.log2(np.maximum(foot, 1.0)), 0, MIP_LEVELS - 1).astype(np.int64)
-    alb = ground_albedo(gx[m], gz[m], lod, bg)
-    light = np.float32(_lambert(np.array([[a, b, c]]), bg)[0])
-    colour[m] = alb * light
-    sunf[m] = _sun_share([a, b, c], bg)
+    """Ground pixels (``which`` 0): v1's shading (:func:`render._shade_ground`) with the v2
+    albedo (:func:`ground_albedo`); also fills the sun share."""
+    m = render._shade_ground(scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz, albedo=ground_albedo)
+    if m is not None:
+        sunf[m] = _sun_share(list(_py_floats(scene.plane)[:3]), scene.background)
 
 
 def ground_albedo(gx, gz, lod, bg) -> np.ndarray:

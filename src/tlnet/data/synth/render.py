@@ -265,16 +265,19 @@ def _shade_sky(bg, dx, dy, dz, which, colour) -> None:
     colour[m] = sky * (1 - cl) + 0.95 * cl
 
 
-def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz) -> None:
-    """Fill ``colour`` (P, 3) and the ground hit ``gx``, ``gz`` (P,) where ``which`` is 0.
+def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz, albedo=None):
+    """Fill ``colour`` (P, 3) and the ground hit ``gx``, ``gz`` (P,) where ``which`` is 0;
+    returns those pixels' indices (None where there are none).
 
     Args:
         d: (3, H, W) ray grid (its spacing gives the focal length).
         t, nd: (P,) ray parameter and n . d of the road hit (``_road_hit``).
+        albedo: the ground's ``(gx, gz, lod, background) -> (M, 3)`` colour; default
+            :func:`_ground_albedo` (the v2 style passes its own).
     """
     m = np.nonzero(which == 0)[0]
     if not len(m):
-        return
+        return None
     bg = scene.background
     a, b, c, _ = _py_floats(scene.plane)
     cx_, _, cz_ = _py_floats(C)
@@ -285,9 +288,10 @@ def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz) 
     # texel footprint of a pixel on the road (grazing rays cover more) -> mip level
     foot = tm * dn2 * np.float32(20.0 / d_f(scene, d)) / np.abs(nd[m])
     lod = np.clip(np.log2(np.maximum(foot, 1.0)), 0, MIP_LEVELS - 1).astype(np.int64)
-    alb = _ground_albedo(gx[m], gz[m], lod, bg)
+    alb = (albedo or _ground_albedo)(gx[m], gz[m], lod, bg)
     light = np.float32(_lambert(np.array([[a, b, c]]), bg)[0])
     colour[m] = alb * light
+    return m
 
 
 def _shade_walls(scene: Scene, C, dy, dz, t, which, colour) -> None:

@@ -39,6 +39,16 @@ PROFILES = ("sedan", "hatchback", "estate", "suv", "mpv")
 _PROFILE_W = np.array([0.32, 0.30, 0.15, 0.13, 0.10])
 
 
+# cabin corners per body: ranges of the four draws of car_parts_v2, in its order (fractions of l)
+CABIN = {
+    "sedan": ((0.30, 0.36), (0.16, 0.22), (0.16, 0.23), (0.11, 0.17)),
+    "hatchback": ((0.28, 0.34), (0.15, 0.20), (0.02, 0.06), (0.06, 0.12)),
+    "estate": ((0.29, 0.35), (0.15, 0.2), (0.02, 0.05), (0.02, 0.06)),
+    "suv": ((0.24, 0.30), (0.10, 0.15), (0.02, 0.05), (0.02, 0.06)),
+    "mpv": ((0.17, 0.23), (0.20, 0.28), (0.02, 0.05), (0.02, 0.05)),
+}
+
+
 def sample_paint(rng) -> tuple:
     """(rgb (3,), gloss) of a random car paint: PAINT_P's colours, +-10 % brightness and a
     little hue; metallic paints gloss 0.5-0.9, solid ones 0.25-0.55."""
@@ -92,31 +102,11 @@ def car_parts_v2(h, w, l, rng) -> list[Part]:
               "suv": u(0.6, 0.67), "mpv": u(0.5, 0.57)}[kind]
     hh = max(hh, 2 * r + 0.05)  # the beltline clears the wheels
     # cabin corners along the length (fractions of l): windshield base/top, rear window base/top
-    if kind == "sedan":
-        a_fb = l / 2 - l * u(0.30, 0.36)
-        a_ft = a_fb - l * u(0.16, 0.22)
-        a_rb = -l / 2 + l * u(0.16, 0.23)
-        a_rt = a_rb + l * u(0.11, 0.17)
-    elif kind == "hatchback":
-        a_fb = l / 2 - l * u(0.28, 0.34)
-        a_ft = a_fb - l * u(0.15, 0.20)
-        a_rb = -l / 2 + l * u(0.02, 0.06)
-        a_rt = a_rb + l * u(0.06, 0.12)
-    elif kind == "estate":
-        a_fb = l / 2 - l * u(0.29, 0.35)
-        a_ft = a_fb - l * u(0.15, 0.2)
-        a_rb = -l / 2 + l * u(0.02, 0.05)
-        a_rt = a_rb + l * u(0.02, 0.06)
-    elif kind == "suv":
-        a_fb = l / 2 - l * u(0.24, 0.30)
-        a_ft = a_fb - l * u(0.10, 0.15)
-        a_rb = -l / 2 + l * u(0.02, 0.05)
-        a_rt = a_rb + l * u(0.02, 0.06)
-    else:  # mpv: short hood, long raked windshield
-        a_fb = l / 2 - l * u(0.17, 0.23)
-        a_ft = a_fb - l * u(0.20, 0.28)
-        a_rb = -l / 2 + l * u(0.02, 0.05)
-        a_rt = a_rb + l * u(0.02, 0.05)
+    fb, ft, rb, rt = CABIN[kind]
+    a_fb = l / 2 - l * u(*fb)
+    a_ft = a_fb - l * u(*ft)
+    a_rb = -l / 2 + l * u(*rb)
+    a_rt = a_rb + l * u(*rt)
     a_ft = max(a_ft, a_rt + 0.5)
     nose = hh * u(0.76, 0.9)  # top of the front bumper / hood's leading edge
     deck = hh * (u(0.9, 0.97) if kind == "sedan" else u(0.95, 1.0))
