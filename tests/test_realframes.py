@@ -30,7 +30,13 @@ def test_match_counts_by_hand():
                     [car_a, car_a, [5, 1.65, 33, 1.5, 1.6, 3.9, 0], [20, 1.65, 40, 1.5, 1.6, 3.9, 0]],
                     scores=[0.9, 0.8, 0.7, 0.2])]
     c = match_counts(gt, det, min_score=0.3)  # the 0.2 detection is not counted
+    by_depth = c.pop("boxed_by_depth")
     assert c == {"cars": 2, "detections": 3, "tp_2d": 2, "tp_bev": 1, "fp_2d": 1, "fp_bev": 2}
+    # car a (20 m) and car b (30 m) share the 20-40 m band, both boxed at 2D IoU >= 0.5
+    assert by_depth == {"0-20 m": [0, 0], "20-40 m": [2, 2], "40- m": [0, 0]}
+    # the 0.9 box shifted by 40 px has 2D IoU 60/140 < 0.5 with car a; car b keeps its box
+    det[0].box2d[:2] += [40, 0, 40, 0]
+    assert match_counts(gt, det, 0.3)["boxed_by_depth"]["20-40 m"] == [1, 2]
 
 
 def test_perfect_detections_reach_the_ceiling_and_a_stereo_model_is_refused(scene, checkpoints, tmp_path,  # noqa: F811
@@ -106,6 +112,8 @@ def test_pair_check_counts_cars_with_a_box_within_the_radius(scene, checkpoints,
     model, _ = load_model(checkpoints["stereo"], "cpu")
     r = pair_check(model, scene, "000000", labels, tmp_path, min_score=0.3, radius=2.0)
     assert (r["cars"], r["within"], r["detections"]) == (2, 1, 3)
+    # the box 2.5 m off car 1 is 2 m or more from both cars; the second box near car 0 is not
+    assert np.hypot(*(moved[1, [0, 2]] - cars.boxes[0, [0, 2]])) >= 2.0 and r["away"] == 1
     assert r["found"][0]["distance"] == pytest.approx(1.5, abs=0.01) and r["missed_depths"] == [cars.boxes[1, 2]]
     assert (tmp_path / "000000_pair.png").exists() and json.loads((tmp_path / "000000_pair.json").read_text())
 

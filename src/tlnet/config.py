@@ -205,9 +205,6 @@ class TrainConfig:
     val_every: int = 0  # 0: only at the end
     val_frames: int = 200
     flip: float = 0.0  # probability of the horizontal-flip augmentation per iteration (paper and official: none)
-    # zoom-in augmentation: half the frames are cropped and resized by a factor drawn from
-    # [1, zoom], both views alike, the projections moved with them (1: off; FrameInput.zoom)
-    zoom: float = 1.0
     skip_empty: bool = True  # skip frames without ground-truth objects of the classes (official)
     device: str = "auto"  # "auto": CUDA when present
     threads: int = 0  # torch CPU threads, 0: default
@@ -412,9 +409,9 @@ REMOVED_KEYS = {"model.rpn_class_outputs": False, "model.refine_centre_radius": 
                 "model.refine_gt_shift": 0.15, "model.refine_class_balance": False,
                 "model.refine_pos_iou_small": 0.0, "model.refine_neg_iou_small": 0.0,
                 "model.refine_iterate": "off", "model.final_vote_iou": 0.0, "model.align_occlusion": False,
-                "train.photometric": 0.0}
+                "train.photometric": 0.0, "train.zoom": 1.0}
 REMOVED_IN = "55461c6"  # the last commit that has the options of REMOVED_KEYS, but for:
-REMOVED_LATER = {"train.photometric": "ac2ce19"}
+REMOVED_LATER = {"train.photometric": "ac2ce19", "train.zoom": "d7cc35f"}
 
 
 def removed_in(key: str) -> str:
@@ -628,7 +625,6 @@ TRAIN_RULES = {
     "val_every": _integer(0, " (0: only at the end)"),
     "val_frames": _integer(0, " (0: every frame of the split)"),  # tlnet.training._validate
     "flip": _between(0, 1, note=" (a probability)"),
-    "zoom": _between(1, 2, note=" (a factor; 1: off)"),
     "skip_empty": _FLAG,
     # the syntax only: whether the device exists is checked when the run starts
     "device": ((lambda v: isinstance(v, str) and re.fullmatch(r"auto|cpu|cuda(:\d+)?|mps", v) is not None),

@@ -76,6 +76,28 @@ def match_counts(gt, det, min_score: float) -> dict:
                     out[key] += 1
     out["fp_2d"] = out["detections"] - out["tp_2d"]
     out["fp_bev"] = out["detections"] - out["tp_bev"]
+    out["boxed_by_depth"] = boxed_by_depth(gt, det, min_score)
+    return out
+
+
+DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, float("inf")))
+
+
+def boxed_by_depth(gt, det, min_score: float, iou: float = 0.5) -> dict:
+    """{"0-20 m": [boxed, cars], "20-40 m": ..., "40- m": ...}: per depth band of the Car
+    labels, how many have a Car detection scoring at least ``min_score`` at 2D IoU >= ``iou``
+    (any detection, no one-to-one matching): where the misses lie, near or far."""
+    from .geometry import iou_2d
+
+    out = {f"{lo:.0f}-{'' if hi == float('inf') else f'{hi:.0f}'} m": [0, 0] for lo, hi in DEPTH_BANDS}
+    for g, d in zip(gt, det):
+        cars = g.of_type("Car")
+        keep = np.array([t == "Car" for t in d.types], bool) & (np.asarray(d.score) >= min_score)
+        best = iou_2d(cars.box2d, d.box2d[keep]).max(axis=1) if len(cars) and keep.any() else np.zeros(len(cars))
+        for (lo, hi), key in zip(DEPTH_BANDS, out):
+            band = (cars.boxes[:, 2] >= lo) & (cars.boxes[:, 2] < hi) if len(cars) else np.zeros(0, bool)
+            out[key][0] += int((best[band] >= iou).sum())
+            out[key][1] += int(band.sum())
     return out
 
 
@@ -162,7 +184,8 @@ def pair_check(model, root, frame_id: str, labels_path, out, min_score: float = 
     KITTI label lines): how many labelled cars get a detection scoring at least ``min_score``
     whose bird's-eye-view centre lies within ``radius`` metres (greedy by score, each detection
     once). Writes ``OUT/<id>_pair.png`` (the hand labels green, the detections orange) and
-    ``OUT/<id>_pair.json``; returns the JSON's dict."""
+    ``OUT/<id>_pair.json``; returns the JSON's dict ("away": the detections at least ``radius``
+    from every labelled car)."""
     from PIL import Image
 
     from .atomic import atomic_path, atomic_write_text
@@ -194,8 +217,16 @@ def pair_check(model, root, frame_id: str, labels_path, out, min_score: float = 
             taken[j] = True
             found.append({"car": j, "z": float(hand.boxes[j, 2]), "distance": round(float(d[j]), 2),
                           "score": round(float(objects.score[k]), 3)})
+    # boxes far from every labelled car, taken or not: false positives, or cars too far or too
+    # hidden for the hand labels (which hold the clearly visible ones only)
+    if len(hand) and len(keep):
+        gap = np.hypot(objects.boxes[keep, 0, None] - hand.boxes[None, :, 0],
+                       objects.boxes[keep, 2, None] - hand.boxes[None, :, 2]).min(axis=1)
+        away = int((gap >= radius).sum())
+    else:
+        away = len(keep)
     report = {"frame": frame_id, "labels": str(labels_path), "cars": len(hand), "within": int(taken.sum()),
-              "radius": radius, "min_score": min_score, "detections": len(keep), "found": found,
+              "radius": radius, "min_score": min_score, "detections": len(keep), "away": away, "found": found,
               "missed_depths": [float(z) for z in hand.boxes[~taken, 2]]}
     out = Path(out)
     img = detection_frame(frame.left, frame.P2, objects.boxes[keep], np.asarray(objects.score)[keep],
@@ -216,7 +247,10 @@ def format_report(report: dict) -> str:
     c = report["counts"]
     lines.append(f"{c['detections']} detections scoring >= {report['min_score']} for {c['cars']} labelled cars: "
                  f"2D IoU 0.7: {c['tp_2d']} TP, {c['fp_2d']} FP; BEV IoU 0.5: {c['tp_bev']} TP, {c['fp_bev']} FP")
+    if "boxed_by_depth" in c:
+        lines.append("labelled cars with such a box at 2D IoU >= 0.5, by depth: "
+                     + ", ".join(f"{k} {v[0]} of {v[1]}" for k, v in c["boxed_by_depth"].items()))
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_SAMPLES", "format_report", "labelled_frames", "match_counts", "pair_check", "real_frame_report"]
+__all__ = ["DEFAULT_SAMPLES", "boxed_by_depth", "format_report", "labelled_frames", "match_counts", "pair_check", "real_frame_report"]

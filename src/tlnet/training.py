@@ -50,7 +50,7 @@ from .errors import TLNetError
 from .inference import predict_dataset
 from .model import precision as amp
 from .model.detector import TLNet, make_input
-from .model.inputs import Targets, random_zoom
+from .model.inputs import Targets
 from .model.losses import LOSS_NAMES
 
 STAGE_NAMES = ("objectness", "rpn", "refinement", "sgd")
@@ -474,8 +474,6 @@ def _step(run: _Run, it: int, batch: list) -> tuple:
         rng = _frame_rng(cfg.train.seed, it, j, run.global_batch)
         if cfg.train.flip > 0 and rng.random() < cfg.train.flip:
             inp = inp.flip()
-        if cfg.train.zoom > 1:
-            inp = random_zoom(inp, cfg.train.zoom, rng)
         frames.append(inp)
         targets.append(Targets.of(inp, rng))
     losses = run.net(frames, targets, stage=stage)

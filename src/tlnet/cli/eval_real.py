@@ -62,7 +62,8 @@ def run(args) -> int:
 
         r = pair_check(model, root, args.pair, args.labels, args.out, args.min_score, args.radius)
         print(f"{what} on {root} {args.pair}: {r['within']} of {r['cars']} hand-labelled cars have a box within "
-              f"{r['radius']:g} m ({r['detections']} boxes scoring >= {r['min_score']}); missed at depths "
+              f"{r['radius']:g} m ({r['detections']} boxes scoring >= {r['min_score']}, {r['away']} of them "
+              f"{r['radius']:g} m or more from every labelled car); missed at depths "
               f"{', '.join(f'{z:.0f}' for z in r['missed_depths']) or 'none'} m -> {args.out}/{args.pair}_pair.png")
         return 0
     report = real_frame_report(model, root, args.out, args.min_score, not args.no_progress, args.force)

@@ -1,5 +1,5 @@
 """Network inputs: one frame's images and calibration (:class:`FrameInput`), the
-training augmentations (horizontal flip, zoom), and the training targets of a frame.
+training augmentation (horizontal flip), and the training targets of a frame.
 
 A batch is a list of FrameInputs. :func:`stack_images` puts all its images into one
 tensor for the backbone: frame ``i``'s left image at index ``i * V`` and, in stereo, its
@@ -62,66 +62,6 @@ class FrameInput:
             box2d = project_box3d_to_2d(boxes, P2, self.image_size)[0] if len(boxes) else self.gt_box2d.copy()
         return FrameInput(images, P2, P3, self.image_size, mirror_plane(self.plane), boxes, box2d, self.frame_id,
                           not self.flipped, self.gt_labels)
-
-    def zoom(self, scale: float, left: int, top: int) -> FrameInput:
-        """The frame seen through a longer lens (training augmentation): every view's input
-        image is cropped to its (H_in / scale, W_in / scale) window at input pixel (left, top)
-        and resized back to (H_in, W_in).
-
-        The boxes stay where they are in 3D; the projections and 2D boxes move with the crop,
-        so the pair stays rectified (both views get the same crop) and a 3D anchor still
-        projects onto the pixels it covers. The 3D anchors make this consistent for mono too:
-        the network scores an anchor's projection against the image, never a depth from an
-        object's size. Original pixel u goes to u' = sx u + bx in the zoomed frame of the
-        same image size (:func:`zoom_affine`). Ground truths whose 2D box keeps less than half
-        its area inside the frame are dropped.
-        """
-        _, _, h_in, w_in = self.images.shape
-        h_c, w_c = max(1, round(h_in / scale)), max(1, round(w_in / scale))
-        if not (0 <= left <= w_in - w_c and 0 <= top <= h_in - h_c):
-            raise ValueError(f"zoom window {w_c}x{h_c} at ({left}, {top}) leaves the {w_in}x{h_in} input")
-        crop = self.images[:, :, top:top + h_c, left:left + w_c]
-        images = F.interpolate(crop, size=(h_in, w_in), mode="bilinear", align_corners=False)
-        A = zoom_affine(self.image_size, (w_in, h_in), (left, top, w_c, h_c))
-        P2 = A @ self.P2
-        P3 = None if self.P3 is None else A @ self.P3
-        width, height = self.image_size
-        box = self.gt_box2d * A[[0, 1, 0, 1], [0, 1, 0, 1]] + A[[0, 1, 0, 1], 2]
-        clipped = np.clip(box, 0.0, [width - 1.0, height - 1.0, width - 1.0, height - 1.0])
-        area = lambda b: np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)  # noqa: E731
-        keep = (area(clipped) > 0) & (area(clipped) >= 0.5 * area(box))
-        labels = None if self.gt_labels is None else self.gt_labels[keep]
-        return FrameInput(images, P2, P3, self.image_size, self.plane, self.gt_boxes[keep], clipped[keep],
-                          self.frame_id, self.flipped, labels)
-
-
-def zoom_affine(image_size, input_size, window) -> np.ndarray:
-    """(3, 3) map of original-image pixels into the zoomed frame of :meth:`FrameInput.zoom`.
-
-    An input of ``input_size`` (W_in, H_in) samples the original ``image_size`` (W, H) at
-    r = W_in / W; input pixel j covers [j, j + 1), so original pixel u sits at input
-    (u + 0.5) r (:func:`to_input_coords`). The ``window`` (left, top, w_c, h_c), in input
-    pixels, resized to W_in x H_in scales by sx = W_in / w_c, so (u' + 0.5) r =
-    ((u + 0.5) r - left) sx, i.e. u' = sx u + 0.5 (sx - 1) - left sx / r (and so for v).
-    """
-    (width, height), (w_in, h_in), (left, top, w_c, h_c) = image_size, input_size, window
-    rx, ry = w_in / width, h_in / height
-    sx, sy = w_in / w_c, h_in / h_c
-    return np.array([[sx, 0.0, 0.5 * (sx - 1.0) - left * sx / rx],
-                     [0.0, sy, 0.5 * (sy - 1.0) - top * sy / ry],
-                     [0.0, 0.0, 1.0]])
-
-
-def random_zoom(inp: FrameInput, max_scale: float, rng: np.random.Generator) -> FrameInput:
-    """:meth:`FrameInput.zoom` of half the frames, by a factor uniform in [1, max_scale] and a
-    uniform window position (three draws of ``rng`` whenever it zooms, one otherwise)."""
-    if rng.random() >= 0.5:
-        return inp
-    scale = float(rng.uniform(1.0, max_scale))
-    _, _, h_in, w_in = inp.images.shape
-    h_c, w_c = max(1, round(h_in / scale)), max(1, round(w_in / scale))
-    return inp.zoom(scale, int(rng.integers(0, w_in - w_c + 1)), int(rng.integers(0, h_in - h_c + 1)))
-
 
 
 @dataclass
