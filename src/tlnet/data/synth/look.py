@@ -270,22 +270,10 @@ def _kerbside(bg, i, side, e, gx, gz, fine, blotch, near_lod, o, col, idx):
 
 
 def _shade_walls(scene: Scene, C, dy, dz, t, which, colour, sunf) -> None:
-    """Facade pixels (``which`` k = 1, 2, ...): :func:`wall_albedo` times the facade's light."""
-    bg = scene.background
-    a, b, c, dp = _py_floats(scene.plane)
-    _, cy_, cz_ = _py_floats(C)
-    for k, wall in enumerate(bg.walls, start=1):
-        m = np.nonzero(which == k)[0]
-        if not len(m):
-            continue
-        tm = t[m]
-        xw = float(wall["x"])
-        yw, zw = cy_ + tm * dy[m], cz_ + tm * dz[m]
-        y_h = a * xw + b * yw + c * zw + dp
-        normal = [-float(wall["side"]), 0.0, 0.0]
-        light = np.float32(_lambert(np.array([normal]), bg)[0])
-        colour[m] = wall_albedo(wall, y_h, zw, bg) * light
-        sunf[m] = _sun_share(normal, bg)
+    """Facade pixels (``which`` k = 1, 2, ...): v1's shading (:func:`render._shade_walls`) with
+    :func:`wall_albedo`, and each facade's sun share into ``sunf``."""
+    for m, normal in render._shade_walls(scene, C, dy, dz, t, which, colour, albedo=wall_albedo):
+        sunf[m] = _sun_share(normal, scene.background)
 
 
 def wall_albedo(wall: dict, y_h, z, bg) -> np.ndarray:

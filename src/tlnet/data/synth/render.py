@@ -294,11 +294,17 @@ def _shade_ground(scene: Scene, C, d, dx, dy, dz, t, nd, which, colour, gx, gz, 
     return m
 
 
-def _shade_walls(scene: Scene, C, dy, dz, t, which, colour) -> None:
-    """Fill ``colour`` (P, 3) where ``which`` (P,) names a facade (1, 2, ...)."""
+def _shade_walls(scene: Scene, C, dy, dz, t, which, colour, albedo=None) -> list:
+    """Fill ``colour`` (P, 3) where ``which`` (P,) names a facade (1, 2, ...); returns each
+    shaded facade's (pixel indices, normal (3,)).
+
+    ``albedo``: the facade's ``(wall, height above the road, z, background) -> (M, 3)`` colour;
+    default :func:`_wall_albedo` (the v2 style passes its own)."""
+    albedo = _wall_albedo if albedo is None else albedo
     bg = scene.background
     a, b, c, dp = _py_floats(scene.plane)
     _, cy_, cz_ = _py_floats(C)
+    shaded = []
     for k, wall in enumerate(bg.walls, start=1):
         m = np.nonzero(which == k)[0]
         if not len(m):
@@ -307,9 +313,12 @@ def _shade_walls(scene: Scene, C, dy, dz, t, which, colour) -> None:
         xw = float(wall["x"])
         yw, zw = cy_ + tm * dy[m], cz_ + tm * dz[m]
         y_h = a * xw + b * yw + c * zw + dp
-        alb = _wall_albedo(wall, y_h, zw, bg)
-        light = np.float32(_lambert(np.array([[-float(wall["side"]), 0.0, 0.0]]), bg)[0])
+        alb = albedo(wall, y_h, zw, bg)
+        normal = [-float(wall["side"]), 0.0, 0.0]
+        light = np.float32(_lambert(np.array([normal]), bg)[0])
         colour[m] = alb * light
+        shaded.append((m, normal))
+    return shaded
 
 
 def _shade_backdrop(scene: Scene, C, dx, dy, t, which, far_k: int, colour) -> None:
