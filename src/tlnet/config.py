@@ -198,6 +198,9 @@ class TrainConfig:
     sgd_lr: float = 1e-4
     sgd_momentum: float = 0.9
     weight_decay: float = 5e-3  # L2 on all parameters (paper)
+    # "none": lr (Adam, stages 1-3) and sgd_lr (stage 4) held (paper); "cosine": each falls
+    # along a half cosine to 0 over its own optimiser's iterations (tlnet.training.lr_at)
+    lr_decay: str = "none"
     grad_clip: float = 0.0  # per-tensor norm clip (official: 1.0); 0 disables
     seed: int = 0
     checkpoint_every: int = 2000
@@ -617,6 +620,7 @@ TRAIN_RULES = {
     "sgd_lr": _positive(),
     "sgd_momentum": _between(0, 1, below_hi=True),
     "weight_decay": _non_negative(),
+    "lr_decay": _one_of("none", "cosine"),
     "grad_clip": _non_negative(" (0: no clipping)"),
     # torch.manual_seed takes at most 64 bits; numpy's generators no negative seed
     "seed": ((lambda v: _is_int(v) and 0 <= v < 2 ** 64), "an integer in [0, 2**64)"),
