@@ -1,6 +1,5 @@
 """Detector stages: shapes, anchors, objectness targets, encodings, training, resume, export."""
 
-import csv
 import math
 
 import numpy as np
@@ -17,7 +16,7 @@ from tlnet.model.anchors import (
 )
 from tlnet.model.detector import TLNet, make_input
 from tlnet.model.matching import depth_jitter
-from tlnet.training import load_checkpoint_file, lr_at, stage_of, train
+from tlnet.training import load_checkpoint_file, stage_of, train
 
 from conftest import CARS, P2_KITTI, write_two_car_scene
 
@@ -92,15 +91,6 @@ def test_stage_schedule():
     assert [stage_of(i, (2, 3, 1, 2)) for i in range(8)] == [1, 1, 2, 2, 2, 3, 4, 4]
 
 
-def test_cosine_lr_falls_over_each_optimisers_own_iterations():
-    t = make_config("tiny", ["train.stage_iters=1,1,2,2", "train.lr=0.004", "train.sgd_lr=0.002"]).train
-    assert [lr_at(i, t) for i in range(6)] == [0.004] * 4 + [0.002] * 2  # "none": held (paper)
-    t.lr_decay = "cosine"
-    # Adam over 4 iterations: (1 + cos(pi k / 4)) / 2 = 1, 0.8536, 0.5, 0.1464; SGD over 2: 1, 0.5
-    np.testing.assert_allclose([lr_at(i, t) for i in range(6)],
-                               [0.004, 0.0034142135624, 0.002, 0.00058578643763, 0.002, 0.001], rtol=1e-9)
-
-
 # ------------------------------------------------------------------ the network
 
 OFFICIAL = ["model.coherence=official", "model.fused_maps=official"]
@@ -173,23 +163,6 @@ def test_checkpoint_resume_gives_the_same_next_step(scene, tmp_path):
     assert a["iteration"] == b["iteration"] == 6
     for k in b["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], msg=k)
-
-
-def test_a_cosine_run_logs_its_lr_and_resumes_on_the_same_curve(scene, tmp_path):
-    sets = ["train.stage_iters=2,2,2,2", "train.checkpoint_every=100", "train.log_every=1", "train.lr_decay=cosine"]
-    train(make_config("tiny", sets, mode="mono"), scene, "train", tmp_path / "a", progress=False, max_iterations=5)
-    train(make_config("tiny", sets, mode="mono"), scene, "train", tmp_path / "a", resume=True, progress=False)
-    train(make_config("tiny", sets, mode="mono"), scene, "train", tmp_path / "b", progress=False)
-    t = make_config("tiny", sets).train
-    for run in ("a", "b"):
-        with open(tmp_path / run / "metrics.csv", newline="") as fh:
-            logged = [float(r["lr"]) for r in csv.DictReader(fh)]
-        # the lr each step used: 1e-3 along 6 Adam iterations' cosine, then 2 of SGD's
-        np.testing.assert_allclose(logged, [lr_at(i, t) for i in range(8)], rtol=1e-5)
-        assert logged[0] == 1e-3 and logged[5] < 1e-4 and logged[6] == 1e-3
-    a, b = (load_checkpoint_file(tmp_path / r / "final.pt")["model"] for r in ("a", "b"))
-    for k in b:
-        torch.testing.assert_close(a[k], b[k], msg=k)
 
 
 def test_resume_applies_train_overrides_and_refuses_model_ones(scene, tmp_path):

@@ -198,9 +198,6 @@ class TrainConfig:
     sgd_lr: float = 1e-4
     sgd_momentum: float = 0.9
     weight_decay: float = 5e-3  # L2 on all parameters (paper)
-    # "none": lr (Adam, stages 1-3) and sgd_lr (stage 4) held (paper); "cosine": each falls
-    # along a half cosine to 0 over its own optimiser's iterations (tlnet.training.lr_at)
-    lr_decay: str = "none"
     grad_clip: float = 0.0  # per-tensor norm clip (official: 1.0); 0 disables
     seed: int = 0
     checkpoint_every: int = 2000
@@ -412,9 +409,9 @@ REMOVED_KEYS = {"model.rpn_class_outputs": False, "model.refine_centre_radius": 
                 "model.refine_gt_shift": 0.15, "model.refine_class_balance": False,
                 "model.refine_pos_iou_small": 0.0, "model.refine_neg_iou_small": 0.0,
                 "model.refine_iterate": "off", "model.final_vote_iou": 0.0, "model.align_occlusion": False,
-                "train.photometric": 0.0, "train.zoom": 1.0}
+                "train.photometric": 0.0, "train.zoom": 1.0, "train.lr_decay": "none"}
 REMOVED_IN = "55461c6"  # the last commit that has the options of REMOVED_KEYS, but for:
-REMOVED_LATER = {"train.photometric": "ac2ce19", "train.zoom": "d7cc35f"}
+REMOVED_LATER = {"train.photometric": "ac2ce19", "train.zoom": "d7cc35f", "train.lr_decay": "fe73a29"}
 
 
 def removed_in(key: str) -> str:
@@ -620,7 +617,6 @@ TRAIN_RULES = {
     "sgd_lr": _positive(),
     "sgd_momentum": _between(0, 1, below_hi=True),
     "weight_decay": _non_negative(),
-    "lr_decay": _one_of("none", "cosine"),
     "grad_clip": _non_negative(" (0: no clipping)"),
     # torch.manual_seed takes at most 64 bits; numpy's generators no negative seed
     "seed": ((lambda v: _is_int(v) and 0 <= v < 2 ** 64), "an integer in [0, 2**64)"),

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,20 +76,6 @@ def class_mean_size(ds: KittiDataset, cls) -> tuple:
     if len(sizes) == 0:
         raise TLNetError(f"no '{cls}' objects in the training split; cannot compute the anchor size", ds.split_file)
     return tuple(float(v) for v in sizes.mean(axis=0))
-
-
-def lr_at(iteration: int, train) -> float:
-    """The learning rate of 0-based ``iteration`` under ``train`` (a TrainConfig): Adam's
-    ``lr`` in stages 1-3, SGD's ``sgd_lr`` in stage 4, with ``lr_decay="cosine"`` each scaled
-    by (1 + cos(pi * k / n)) / 2 at the k-th of its optimiser's n iterations. A function of
-    the iteration alone, so a resumed run follows the same curve."""
-    adam = int(sum(train.stage_iters[:3]))
-    stage4 = iteration >= adam
-    base = train.sgd_lr if stage4 else train.lr
-    if train.lr_decay == "none":
-        return base
-    k, n = (iteration - adam, int(train.stage_iters[3])) if stage4 else (iteration, adam)
-    return base * 0.5 * (1.0 + math.cos(math.pi * k / max(n, 1)))
 
 
 def make_optimizer(model, cfg: Config, stage: int):
@@ -484,8 +469,6 @@ def _step(run: _Run, it: int, batch: list) -> tuple:
     stage = stage_of(it, cfg.train.stage_iters)
     if stage == 4 and not isinstance(run.optimizer, torch.optim.SGD):
         run.optimizer = make_optimizer(run.model, cfg, 4)
-    for group in run.optimizer.param_groups:
-        group["lr"] = lr_at(it, cfg.train)
     frames, targets = [], []
     for j, inp in batch:
         rng = _frame_rng(cfg.train.seed, it, j, run.global_batch)
@@ -544,8 +527,7 @@ def _after_step(run: _Run, done: int, stage: int, step_losses: dict, bar, t0: fl
                          **({"skipped": run.skipped} if run.scaler is not None else {})})
         _log_row(run.out / "metrics.csv", {"iteration": done, "stage": stage, "seconds": round(time.time() - t0, 2),
                                            **{k: f"{step_losses.get(k, 0.0):.5f}" for k in LOSS_NAMES},
-                                           "lr": f"{run.optimizer.param_groups[0]['lr']:.6g}", "precision": model.precision,
-                                           "skipped_steps": run.skipped})
+                                           "precision": model.precision, "skipped_steps": run.skipped})
     if done % cfg.train.checkpoint_every == 0 or done == run.stop:
         _checkpoint(run.out / "last.pt", model, run.optimizer, cfg, done, run.scaler, run.skipped, run.ctx,
                     run.device, run.record, run.clock)
@@ -605,4 +587,4 @@ def _validate(model, cfg: Config, data_root, split: str, out: Path, iteration: i
 
 # save_checkpoint, load_checkpoint_file and resolve_device live in tlnet.checkpoint; the names stay
 # importable from here for existing callers
-__all__ = ["train", "stage_of", "lr_at", "save_checkpoint", "load_checkpoint_file", "resolve_device", "class_mean_size"]
+__all__ = ["train", "stage_of", "save_checkpoint", "load_checkpoint_file", "resolve_device", "class_mean_size"]
