@@ -120,7 +120,7 @@ def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
     """bf16 rounds activations to 8 mantissa bits (0.4 %). On the same weights and inputs
     it moves the objectness and scores by at most 0.03 (the RPN's, 99 % of them by at most
     0.02 and all by at most 0.06) and the refined boxes by at most
-    5 cm (centre), 2 % (size) and 0.05 rad, for the same proposals. The final detections then
+    3 cm + 0.5 % of their range (centre), 2 % (size) and 0.05 rad, for the same proposals. The final detections then
     differ where two boxes nearly tie in NMS; the best score stays."""
     model, inp = _trained(scene, mode)
     model.set_precision("fp32")
@@ -140,7 +140,10 @@ def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
     d = np.abs(r16 - r32)
     assert d.max() < 0.06 and np.quantile(d, 0.99) < 0.02
     assert np.abs(s16 - s32).max() < 0.03
-    assert np.abs(b16[:, :3] - b32[:, :3]).max() < 0.05
+    # a centre decodes as the proposal's plus deltas scaled by its size and depth, so bf16's
+    # relative rounding moves a far box more (up to 5.3 cm, 3-17 m away, on a Zen 5 with bf16)
+    dist = np.linalg.norm(b32[:, :3], axis=1)
+    assert (np.abs(b16[:, :3] - b32[:, :3]).max(axis=1) < 0.03 + 0.005 * dist).all()
     # sizes decode as exp(delta) x anchor size, so their rounding error grows with the size: an
     # untrained proposal can come out 14 m long, where 1 % (the most measured, with one thread's
     # weights) is 11 cm
