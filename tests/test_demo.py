@@ -78,6 +78,10 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "AP_3D IoU=0.5" in printed and "| mono |" in printed and "| stereo |" in printed
+    r40 = {m: json.loads((out / m / "eval.json").read_text())["Car"]["3d"]["0.5"]["R40"]["moderate"]
+           for m in ("mono", "stereo", "stereo_align")}
+    assert (f"AP_3D@0.5 moderate, R40: mono {r40['mono']:.2f}, stereo {r40['stereo']:.2f}, "
+            f"stereo_align {r40['stereo_align']:.2f}") in printed
     report = (out / "report.md").read_text()
     assert "| stereo |" in report and "AP_LOC" in report
     for mode in ("mono", "stereo"):

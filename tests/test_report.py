@@ -9,7 +9,7 @@ from tlnet.cli import main as cli_main
 from tlnet.data.kitti import Objects
 from tlnet.errors import TLNetError
 from tlnet.evaluation import evaluate
-from tlnet.evaluation.report import build_report, seed_groups
+from tlnet.evaluation.report import build_report, r40_line, seed_groups
 
 CAR = np.array([[0.0, 1.65, 15.0, 1.5, 1.6, 3.9, 0.0]])
 
@@ -103,3 +103,19 @@ def test_a_row_inferred_from_another_runs_checkpoint_carries_that_training_and_i
     # without inference.json it says that nothing was recorded
     (derived / "results" / "inference.json").unlink()
     assert any(line.startswith("| stereo_align_s0 | no provenance.json") for line in build_report([derived]).splitlines())
+
+
+def test_the_r40_line_shows_what_r11s_first_recall_point_hides():
+    # 45 frames of one car; only the best-scored detection is right, the others 5 m off in
+    # depth. R11 samples recall 0, where the precision is 1: 1/11 = 9.09. R40 starts at recall
+    # 1/40, above the 1/45 this model reaches: 0.
+    dets = [objects(CAR + [[0, 0, 5.0 * (k > 0), 0, 0, 0, 0]], np.array([0.9 - 0.001 * k])) for k in range(45)]
+    res = evaluate([objects(CAR)] * 45, dets, classes=("Car",))
+    assert res["Car"]["3d"]["0.5"]["R11"]["moderate"] == pytest.approx(100 / 11)
+    perfect = evaluate([objects(CAR)] * 45, [objects(CAR, np.array([0.9 - 0.001 * k])) for k in range(45)],
+                       classes=("Car",))
+    line = r40_line({"lucky": res, "perfect": perfect, "no_car": {"Pedestrian": {}}})
+    assert line == (f"AP_3D@0.5 moderate, R40: lucky 0.00, "
+                    f"perfect {perfect['Car']['3d']['0.5']['R40']['moderate']:.2f}")
+    assert perfect["Car"]["3d"]["0.5"]["R40"]["moderate"] > 90
+    assert r40_line({}) == "AP_3D@0.5 moderate, R40: (no run has Car AP_3D@0.5)"

@@ -27,6 +27,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..demo import paper_tables, run_demo
+    from ..evaluation.report import r40_line
 
     if args.minutes <= 0 or (args.iterations is not None and args.iterations < 1):
         from ..errors import TLNetError
@@ -35,5 +36,7 @@ def run(args) -> int:
                    minutes=args.minutes, iterations=args.iterations)
     print("\nCar, synthetic val split, AP|R11 (easy / moderate / hard)\n")
     print(paper_tables(res["results"]))
+    # R11 alone flatters a barely trained row (its first recall point): the KITTI server's R40 too
+    print("\n" + r40_line(res["results"]) + " (every R40 table: the report)")
     print(f"\nreport: {res['report']} ({res['seconds']:.0f} s)")
     return 0

@@ -44,6 +44,15 @@ def paper_tables(results: dict, key: str = "R11") -> str:
     return "\n\n".join(out)
 
 
+def r40_line(results: dict) -> str:
+    """Each run's moderate Car AP_3D@0.5 in R40, on one line ('AP_3D@0.5 moderate, R40: mono
+    2.17, stereo 0.79'). R11's first recall point counts 1/11 (9.09) whenever the best-scored
+    box is right, so a weak model's R11 can read 9-10 where its R40 is 1-2."""
+    cells = [f"{method} {res['Car']['3d']['0.5']['R40']['moderate']:.2f}" for method, res in results.items()
+             if _has(res, "Car", (("3d", ("0.5",)),))]
+    return "AP_3D@0.5 moderate, R40: " + (", ".join(cells) if cells else "(no run has Car AP_3D@0.5)")
+
+
 def _has(res: dict, cls: str, tables) -> bool:
     """Whether an eval dict holds ``cls`` at every (metric, thresholds) of ``tables``
     (``tlnet eval --classes`` or custom thresholds can leave them out)."""
