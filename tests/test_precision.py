@@ -119,8 +119,8 @@ def _stages(model, inp, proposals, anchors=None):
 def test_bf16_and_fp32_agree_on_the_same_weights(scene, mode):  # noqa: F811
     """bf16 rounds activations to 8 mantissa bits (0.4 %). On the same weights and inputs
     it moves the objectness and scores by at most 0.03 (the RPN's, 99 % of them by at most
-    0.02 and all by at most 0.06) and the refined boxes by at most
-    3 cm + 0.5 % of their range (centre), 2 % (size) and 0.05 rad, for the same proposals. The final detections then
+    0.02 and all by at most 0.06) and the refined boxes by at most 3 cm + 0.5 % of their range
+    (centre), 2 % (size) and 0.05 rad, for the same proposals. The final detections then
     differ where two boxes nearly tie in NMS; the best score stays."""
     model, inp = _trained(scene, mode)
     model.set_precision("fp32")

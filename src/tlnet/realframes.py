@@ -253,4 +253,5 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_SAMPLES", "boxed_by_depth", "format_report", "labelled_frames", "match_counts", "pair_check", "real_frame_report"]
+__all__ = ["DEFAULT_SAMPLES", "boxed_by_depth", "format_report", "labelled_frames", "match_counts", "pair_check",
+           "real_frame_report"]
