@@ -140,3 +140,70 @@ def test_the_demo_continues_mono_and_tlnet_from_one_base_model_unless_an_older_p
     assert sum(planned["stage_iters"]["base"]) == base > 40
     assert planned["stage_iters"] == demo.stage_plan(base, DEMO)
     assert sum(planned["stage_iters"]["stereo"]) == sum(planned["stage_iters"]["mono"]) == round(demo.FINE_SHARE * base)
+
+
+def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_trained(tmp_path, monkeypatch):
+    import time
+
+    import tlnet.demo as demo
+    import tlnet.training
+
+    runs, probes = [], []
+    monkeypatch.setattr(tlnet.training, "train", lambda cfg, data, split, run_dir, **kw: runs.append(
+        (run_dir.name, tuple(cfg.train.stage_iters))))
+
+    def probe(cfg, *a, init=None, **k):  # trained steps (from the base's weights) cost half the untrained ones
+        probes.append((cfg.model.mode, init))
+        return [(2.0 if cfg.model.mode == "stereo" else 1.0) * (0.5 if init else 1.0)] * 4
+
+    monkeypatch.setattr(budget, "probe_seconds", probe)
+    plan = {"minutes": 10.0, "rest_seconds": 20.0, "stage_iters": demo.stage_plan(100, DEMO), "lines": ["base: x"]}
+    t0 = time.time() - 100.0  # the data and the base model took 100 s of the 600
+    timing = {"train_base_s": 90.0}  # as if this call had trained it
+    (tmp_path / "base").mkdir()
+    (tmp_path / "base" / "final.pt").touch()
+    # its logged steps: 0.25 s an iteration in stages 2-4 (the jumps as a stage begins, e.g.
+    # a validation, are left out), half what the probe says of mono from its weights
+    rows = [(20, 1, 5), (40, 1, 10), (60, 2, 100), (80, 2, 105), (100, 3, 200), (120, 3, 205), (140, 4, 300),
+            (160, 4, 305)]
+    (tmp_path / "base" / "metrics.csv").write_text("iteration,stage,seconds\n" + "".join(
+        f"{i},{st},{sec}\n" for i, st, sec in rows))
+    assert budget.logged_seconds(tmp_path / "base" / "metrics.csv") == {1: 0.25, 2: 0.25, 3: 0.25, 4: 0.25}
+    new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=plan, t0=t0)
+    base = tmp_path / "base" / "final.pt"
+    assert probes == [("mono", base), ("stereo", base)]
+    # the probes scaled by 0.25 / 0.5: 0.95 x (600 - 100 - 20 s) over 0.25 + 0.5 s an iteration
+    # of the two, 608 each (to the second, since the test's own time counts against the budget)
+    fine = new["fine_iterations"]
+    assert new["probe_scale"] == pytest.approx(0.5) and new["fine_stage_seconds"]["stereo"] == [0.5] * 4
+    assert 600 <= fine <= 608 and new["stage_iters"]["mono"] == new["stage_iters"]["stereo"]
+    assert sum(new["stage_iters"]["mono"]) == fine and new["stage_iters"]["base"] == plan["stage_iters"]["base"]
+    assert runs == [("mono", new["stage_iters"]["mono"]), ("stereo", new["stage_iters"]["stereo"])]
+    assert budget.read_plan(tmp_path / "plan.json")["fine_iterations"] == fine
+    assert demo.replay_command(new) == f"--iterations 100,{fine}"
+    assert "sized after base" in new["lines"][1] and new["lines"][0] == "base: x"
+    # a replayed plan (no budget), or a base model trained by an earlier call, is not sized again
+    probes.clear()
+    assert demo._train_models(tmp_path, tmp_path / "data", [], False, {}, plan=plan, t0=t0) is plan
+    replayed = {"iterations": 100, "stage_iters": demo.stage_plan(100, DEMO, 250)}
+    assert demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=replayed, t0=t0) is replayed
+    assert probes == [] and sum(replayed["stage_iters"]["stereo"]) == 250
+
+
+def test_demo_iterations_take_n_or_n_comma_m(tmp_path, capsys):
+    for bad in ("0", "10,0", "a", "1,2,3"):
+        with pytest.raises(SystemExit) as err:
+            main(["demo", "--out", str(tmp_path / "d"), "--iterations", bad])
+        assert err.value.code == 2
+    assert "expected N or N,M" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_logged_seconds_skip_a_resumed_runs_restarted_clock(tmp_path):
+    path = tmp_path / "metrics.csv"
+    path.write_text("iteration,stage,seconds\n10,3,1.0\n20,3,3.0\n30,3,0.5\n40,3,1.5\n50,3,3.5\n")
+    # 0.2, (the clock restarted: left out), 0.1, 0.2 s an iteration: median 0.2
+    assert budget.logged_seconds(path) == {3: pytest.approx(0.2)}
+    assert budget.logged_seconds(tmp_path / "none.csv") == {}
+    path.write_text("iteration,stage\n10,3\n")
+    assert budget.logged_seconds(path) == {}

@@ -73,7 +73,7 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     # aligned detection below is then one of the stereo model's, moved
     # the demo's own plan, replayed at a toy size: a base mono model of 60 iterations, then mono
     # and TLNet 40 each from its weights
-    args = ["demo", "--out", str(out), "--frames", "6", "--iterations", "60", "--no-progress"] + \
+    args = ["demo", "--out", str(out), "--frames", "6", "--iterations", "60,40", "--no-progress"] + \
         sum((["--set", s] for s in TOY + ["model.align.vote_iou=0"]), [])
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -83,7 +83,8 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     assert (f"AP_3D@0.5 moderate, R40: mono {r40['mono']:.2f}, stereo {r40['stereo']:.2f}, "
             f"stereo_align {r40['stereo_align']:.2f}") in printed
     report = (out / "report.md").read_text()
-    assert "| stereo |" in report and "AP_LOC" in report
+    assert "| stereo |" in report and "AP_LOC" in report and "replayed by `tlnet demo --iterations 60,40`" in report
+    assert json.loads((out / "stereo" / "plan.json").read_text())["stage_iters"] == {"stereo": [0, 7, 27, 6]}
     for mode in ("mono", "stereo"):
         res = json.loads((out / mode / "eval.json").read_text())
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3

@@ -25,14 +25,16 @@ PROBE_STEPS = 4  # timed iterations of each of stages 1-3 (the first one of the 
 MIN_ITERATIONS = 40  # a plan never trains fewer: the staged schedule needs a few steps a stage
 
 
-def probe_seconds(cfg: Config, data_root, split: str = "train", steps: int = PROBE_STEPS) -> list:
+def probe_seconds(cfg: Config, data_root, split: str = "train", steps: int = PROBE_STEPS, init=None) -> list:
     """Seconds per iteration of each of the 4 stages of ``cfg``'s training on this machine.
 
     A short real training (``steps`` iterations of stages 1-3, from the run's own seed, in a
     temporary folder) is timed iteration by iteration (``metrics.csv``); each stage's figure
     is the median, the first iteration (model set-up, first batch) left out. SGD (stage 4)
     costs what stage 3 does. An untrained model keeps more anchors than a trained one, so
-    stages 2-4 are, if anything, overestimated: a plan ends early rather than late."""
+    stages 2-4 are, if anything, overestimated: a plan ends early rather than late. ``init``:
+    a checkpoint the probe starts from (``tlnet train --init``), for the cost of a trained
+    model's steps."""
     from .training import train
 
     probe = copy.deepcopy(cfg)
@@ -41,14 +43,26 @@ def probe_seconds(cfg: Config, data_root, split: str = "train", steps: int = PRO
     probe.train.checkpoint_every = 10 ** 9  # only the final checkpoint
     probe.train.val_every = 0
     with tempfile.TemporaryDirectory(prefix="tlnet-probe-") as tmp:
-        train(probe, data_root, split, tmp, progress=False)
-        with open(Path(tmp) / "metrics.csv", newline="") as f:
-            rows = [(int(r["stage"]), float(r["seconds"])) for r in csv.DictReader(f)]
-    per_stage = {1: [], 2: [], 3: []}
-    for (_, before), (stage, after) in zip(rows, rows[1:]):
-        per_stage[stage].append(after - before)
-    out = [statistics.median(per_stage[k]) if per_stage[k] else 0.0 for k in (1, 2, 3)]
+        train(probe, data_root, split, tmp, progress=False, init=init)
+        per_stage = logged_seconds(Path(tmp) / "metrics.csv")
+    out = [per_stage.get(k, 0.0) for k in (1, 2, 3)]
     return [max(s, 1e-3) for s in out] + [max(out[2], 1e-3)]
+
+
+def logged_seconds(metrics_csv) -> dict:
+    """{stage: median seconds per iteration} of a training from its ``metrics.csv``, over the
+    intervals between logged rows of the same stage (the first row, the set-up, and each
+    stage's change are left out); {} where the file is missing or says nothing."""
+    try:
+        with open(metrics_csv, newline="") as f:
+            rows = [(int(r["iteration"]), int(r["stage"]), float(r["seconds"])) for r in csv.DictReader(f)]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    per_stage = {}
+    for (i0, s0, t0), (i1, s1, t1) in zip(rows, rows[1:]):
+        if s0 == s1 and i1 > i0 and t1 > t0:  # a resumed run restarts its clock
+            per_stage.setdefault(s1, []).append((t1 - t0) / (i1 - i0))
+    return {k: statistics.median(v) for k, v in per_stage.items()}
 
 
 def split_schedule(total: int, proportions) -> tuple:

@@ -38,22 +38,26 @@ PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 # both). The two rows then differ only in what the second image adds. Over three seeds each,
 # against both trained from scratch in the same time this lifts the aligned row's AP_3D@0.3 by
 # 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5 by 6
-# (docs/results.md, "The demo").
+# (docs/results.md, "The demo"). Under a time budget, the runs continued from the base model are
+# sized again once it is trained (:func:`replan_fine`): a trained model's steps cost less than
+# the untrained probe's, and the time that frees goes to them.
 FINE_SHARE = 1.0
 FINE_PROPORTIONS = (0, 1, 4, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
 
 
 def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,
-             overrides=(), minutes: float | None = None, iterations: int | None = None) -> dict:
+             overrides=(), minutes: float | None = None, iterations: int | None = None,
+             fine_iterations: int | None = None) -> dict:
     """Run the whole demo; returns {"results": {mode: eval dict}, "seconds": ..., "report": path,
     "plan": the schedule plan or None}.
 
     The schedule: an explicit ``train.stage_iters`` override as it is, for mono and stereo
-    from scratch; else ``iterations`` of the base model and the runs continued from it
-    (:func:`stage_plan`); else the plan OUT/plan.json holds (a resumed demo); else, with
-    ``minutes``, one sized on this machine so that the whole demo ends within them
-    (:func:`plan_schedule`); else the preset's own, from scratch."""
+    from scratch; else ``iterations`` of the base model and ``fine_iterations`` (default
+    :data:`FINE_SHARE` times as many) of the runs continued from it (:func:`stage_plan`); else
+    the plan OUT/plan.json holds (a resumed demo); else, with ``minutes``, one sized on this
+    machine so that the whole demo ends within them (:func:`plan_schedule`, then
+    :func:`replan_fine`); else the preset's own, from scratch."""
     from .data.synth import generate_dataset
 
     t0 = time.time()
@@ -63,8 +67,8 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     if not (data / "ImageSets" / "val.txt").exists():
         generate_dataset(data, frames, seed=seed, force=data.exists(), progress=progress)
     timing = {}
-    plan = _schedule(out, data, seed, overrides, minutes, iterations, t0)
-    _train_models(out, data, overrides, progress, timing, seed, plan)
+    plan = _schedule(out, data, seed, overrides, minutes, iterations, t0, fine_iterations)
+    plan = _train_models(out, data, overrides, progress, timing, seed, plan, t0)
     results = _evaluate_rows(out, data, progress, timing)
     pictures, coherence = _draw_pictures(out, data)
     report = out / "report.md"
@@ -73,7 +77,7 @@ def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = Fa
     return {"results": results, "seconds": time.time() - t0, "report": report, "timing": timing, "plan": plan}
 
 
-def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, t0: float):
+def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, t0: float, fine_iterations=None):
     """The demo's schedule plan ({"stage_iters": {mode: stages}, ...}), or None where an
     explicit ``train.stage_iters`` override (or no budget) leaves the preset's; recorded in
     OUT/plan.json and printed."""
@@ -83,7 +87,9 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
     if any(str(o).strip().startswith("train.stage_iters") for o in overrides):
         return None
     recorded = budget.read_plan(out / "plan.json")
-    if recorded is not None and iterations is not None and recorded.get("iterations") != iterations:
+    proportions = make_config("demo").train.stage_iters
+    if recorded is not None and iterations is not None and \
+            recorded["stage_iters"] != stage_plan(iterations, proportions, fine_iterations):
         # its models may be trained already: a second plan would no longer say what they are
         held = ", ".join(f"{m} {sum(s)}" for m, s in recorded["stage_iters"].items())
         raise TLNetError(f"the demo folder holds another plan ({held} iterations); --force starts over with "
@@ -91,15 +97,19 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
     if recorded is not None:
         plan = recorded
     elif iterations is not None or minutes is not None:
-        proportions = make_config("demo").train.stage_iters
         if iterations is not None:
-            plan = {"iterations": iterations, "stage_iters": stage_plan(iterations, proportions)}
+            plan = {"iterations": iterations, "stage_iters": stage_plan(iterations, proportions, fine_iterations)}
         else:
             plan = plan_schedule(out, data, seed, overrides, minutes, t0)
         budget.write_plan(out / "plan.json", plan)
     else:
         return None
-    for line in plan_lines(plan):
+    lines = plan_lines(plan)
+    if "minutes" in plan and "fine_iterations" not in plan and "base" in plan["stage_iters"]:
+        # sized again once base is trained (_train_models): only base's figure is final
+        lines = lines[:1] + [f"mono, stereo: about {sum(plan['stage_iters']['mono']):,} iterations each, from base; "
+                             "sized again once it is trained"]
+    for line in lines:
         print(f"demo plan: {line}", flush=True)
     return plan
 
@@ -113,14 +123,25 @@ def plan_lines(plan: dict) -> list:
     return [line + (", from base" if warm and not line.startswith("base") else "") for line in lines]
 
 
-def stage_plan(iterations: int, proportions) -> dict:
+def stage_plan(iterations: int, proportions, fine_iterations: int | None = None) -> dict:
     """{run: stage_iters} of a demo whose base mono model trains ``iterations`` in
-    ``proportions``, and whose mono and TLNet runs, started from it, :data:`FINE_SHARE` times
-    as many (at least :data:`tlnet.budget.MIN_ITERATIONS`) in :data:`FINE_PROPORTIONS`."""
+    ``proportions``, and whose mono and TLNet runs, started from it, ``fine_iterations``
+    (default :data:`FINE_SHARE` times as many, at least :data:`tlnet.budget.MIN_ITERATIONS`)
+    in :data:`FINE_PROPORTIONS`."""
     from . import budget
 
-    fine = budget.split_schedule(max(budget.MIN_ITERATIONS, round(FINE_SHARE * iterations)), FINE_PROPORTIONS)
+    if fine_iterations is None:
+        fine_iterations = max(budget.MIN_ITERATIONS, round(FINE_SHARE * iterations))
+    fine = budget.split_schedule(fine_iterations, FINE_PROPORTIONS)
     return {"base": budget.split_schedule(iterations, proportions), "mono": fine, "stereo": fine}
+
+
+def replay_command(plan: dict) -> str:
+    """The ``tlnet demo`` option that trains ``plan``'s runs again, e.g. '--iterations 968,1650'."""
+    stages = plan["stage_iters"]
+    if "base" not in stages:
+        return f"--set train.stage_iters={','.join(map(str, stages['mono']))}"
+    return f"--iterations {sum(stages['base'])},{sum(stages['mono'])}"
 
 
 def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t0: float) -> dict:
@@ -149,8 +170,39 @@ def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t
                      for r, (share, props) in shares.items()]
     stages = stage_plan(budget.plan_total(budget_s, per_iteration), proportions)
     return {"minutes": minutes, "stage_iters": stages, "stage_seconds": stage_seconds,
-            "inference_seconds_per_frame": per_frame,
+            "inference_seconds_per_frame": per_frame, "rest_seconds": rest,
             "lines": [budget.plan_line(r, stages[r], stage_seconds[TRAININGS[r]], shares[r][1]) for r in TRAININGS]}
+
+
+def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: float) -> dict:
+    """``plan`` with its mono and TLNet runs sized again once the base model is trained, to
+    the time left of the budget after the inference ``plan`` set aside (both for the same
+    iterations). A few steps' probe overestimates a long training's steps (on the Zen 5 by
+    about 1.3x: their shapes change every step, and the first steps of each shape cost
+    more), so the probes from the base's weights give only TLNet's cost against mono's, and
+    the base's own logged steps of the stages they train (a mono model) set the scale.
+    Recorded as ``fine_iterations``, ``fine_stage_seconds`` and ``probe_scale``."""
+    from . import budget
+    from .config import make_config
+
+    base = out / "base" / "final.pt"
+    seconds = {m: budget.probe_seconds(make_config("demo", [f"train.seed={seed}", *overrides], mode=m), data,
+                                       "train", init=base) for m in MODES}
+    logged = budget.logged_seconds(out / "base" / "metrics.csv")
+    scale = 1.0
+    if all(k in logged for k in (2, 3, 4)):
+        measured = budget.seconds_per_iteration([0.0, logged[2], logged[3], logged[4]], FINE_PROPORTIONS)
+        scale = measured / budget.seconds_per_iteration(seconds["mono"], FINE_PROPORTIONS)
+    seconds = {m: [x * scale for x in v] for m, v in seconds.items()}
+    left = plan["minutes"] * 60.0 - (time.time() - t0) - plan["rest_seconds"]
+    per_iteration = [budget.seconds_per_iteration(seconds[m], FINE_PROPORTIONS) for m in MODES]
+    fine = budget.plan_total(0.95 * left, per_iteration)
+    stages = budget.split_schedule(fine, FINE_PROPORTIONS)
+    lines = [line for line in plan.get("lines", []) if line.startswith("base")]
+    lines += [budget.plan_line(m, stages, seconds[m], FINE_PROPORTIONS) + f" (sized after base, {left:.0f} s left)"
+              for m in MODES]
+    return {**plan, "fine_iterations": fine, "fine_stage_seconds": seconds, "probe_scale": scale, "lines": lines,
+            "stage_iters": {**plan["stage_iters"], "mono": stages, "stereo": stages}}
 
 
 def _clear_out(out: Path, force: bool) -> None:
@@ -163,14 +215,16 @@ def _clear_out(out: Path, force: bool) -> None:
 
 
 def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict, seed: int = 0,
-                  plan: dict | None = None) -> None:
+                  plan: dict | None = None, t0: float | None = None) -> dict | None:
     """Train (or finish training) each run into OUT/RUN/final.pt, with ``train.seed`` = the
     demo's ``seed`` (so that a demo's seeds 0, 1, 2 are three seeds of data and training
     alike; an explicit ``--set train.seed`` wins); adds the seconds of each training done to
     ``timing``. ``plan``: the schedule of each run (:func:`_schedule`), also written to
     OUT/RUN/plan.json. A plan with a ``base`` run trains it first and starts mono and TLNet
     from its weights (:data:`TRAININGS`); one without (recorded before, or None under an
-    explicit ``train.stage_iters``) trains mono and TLNet from scratch."""
+    explicit ``train.stage_iters``) trains mono and TLNet from scratch. A measured plan
+    (``minutes``) whose base model this call trained is sized again before mono and TLNet
+    (:func:`replan_fine`, from the demo's start ``t0``); returns the plan as trained."""
     from . import budget
     from .config import make_config
     from .training import train
@@ -178,6 +232,12 @@ def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict
     runs = [r for r in TRAININGS if plan is not None and r in plan["stage_iters"]] or list(MODES)
     for run in runs:
         mode, run_dir = TRAININGS[run], out / run
+        if run == "mono" and t0 is not None and plan is not None and "minutes" in plan and "fine_iterations" not in plan \
+                and "train_base_s" in timing and not any((out / r / "last.pt").exists() for r in MODES):
+            plan = replan_fine(out, data, seed, overrides, plan, t0)
+            budget.write_plan(out / "plan.json", plan)
+            for line in plan_lines(plan)[1:]:
+                print(f"demo plan: {line}", flush=True)
         if not (run_dir / "final.pt").exists():
             t = time.time()
             planned = [] if plan is None else [f"train.stage_iters={','.join(map(str, plan['stage_iters'][run]))}"]
@@ -189,6 +249,7 @@ def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict
             init = out / "base" / "final.pt" if "base" in runs and run != "base" and not resume else None
             train(cfg, data, "train", run_dir, resume=resume, progress=progress, init=init)
             timing[f"train_{run}_s"] = round(time.time() - t, 1)
+    return plan
 
 
 def _evaluate_rows(out: Path, data: Path, progress: bool, timing: dict) -> dict:
@@ -287,7 +348,7 @@ def _report_lines(out: Path, frames: int, seed: int, results: dict, pictures: li
         warm = (" A mono model is trained first (`base/`); mono and stereo then each continue from its "
                 "weights for the same iterations, so that the rows differ only in the second image."
                 if "base" in plan["stage_iters"] else "")
-        schedule = [f"Schedule ({how}; recorded in plan.json, replayed by `tlnet demo --iterations N`): "
+        schedule = [f"Schedule ({how}; recorded in plan.json, replayed by `tlnet demo {replay_command(plan)}`): "
                     + "; ".join(plan_lines(plan)) + "." + warm, ""]
     lines = ["# tlnet demo report", "",
              f"Synthetic scenes: {frames} frames (seed {seed}), half for training and half for evaluation; "

@@ -15,9 +15,10 @@ def register(sub) -> None:
     p.add_argument("--minutes", type=float, default=10.0,
                    help="size the schedule so that the whole demo ends within this many minutes on this machine "
                         "(default 10; its steps are measured first); a resumed demo keeps its plan (OUT/plan.json)")
-    p.add_argument("--iterations", type=int, default=None,
-                   help="train the first (base) mono model this many iterations instead, and mono and stereo as "
-                        "many again from it: replays a recorded plan exactly on any machine")
+    p.add_argument("--iterations", type=_iterations, default=None, metavar="N[,M]",
+                   help="train the first (base) mono model N iterations instead, and mono and stereo M each from "
+                        "it (default M = N): replays a recorded plan (its report says which) exactly on any "
+                        "machine")
     p.add_argument("--force", action="store_true", help="delete OUT and start over")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override the demo preset, e.g. --set train.stage_iters=50,50,100,20")
@@ -25,15 +26,29 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _iterations(text: str) -> tuple:
+    """'N' or 'N,M' -> (N, M or None)."""
+    import argparse
+
+    try:
+        counts = [int(x) for x in text.split(",")]
+    except ValueError:
+        counts = []
+    if len(counts) not in (1, 2) or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"expected N or N,M (iterations >= 1), got {text!r}")
+    return counts[0], (counts[1] if len(counts) == 2 else None)
+
+
 def run(args) -> int:
     from ..demo import paper_tables, run_demo
     from ..evaluation.report import r40_line
 
-    if args.minutes <= 0 or (args.iterations is not None and args.iterations < 1):
+    if args.minutes <= 0:
         from ..errors import TLNetError
-        raise TLNetError("--minutes must be > 0 and --iterations >= 1")
+        raise TLNetError("--minutes must be > 0")
+    base, fine = args.iterations if args.iterations is not None else (None, None)
     res = run_demo(args.out, args.frames, args.seed, args.force, not args.no_progress, args.overrides,
-                   minutes=args.minutes, iterations=args.iterations)
+                   minutes=args.minutes, iterations=base, fine_iterations=fine)
     print("\nCar, synthetic val split, AP|R11 (easy / moderate / hard)\n")
     print(paper_tables(res["results"]))
     # R11 alone flatters a barely trained row (its first recall point): the KITTI server's R40 too
