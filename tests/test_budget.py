@@ -87,11 +87,11 @@ def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, ca
     assert trained == {"mono": (2, 3, 9, 2)}  # the base run, a mono model
     printed = capsys.readouterr().out
     assert "demo plan: base: 16 iterations (2,3,9,2)" in printed
-    assert "demo plan: stereo: 40 iterations (0,7,27,6), from base" in printed
+    assert "demo plan: stereo: 40 iterations (0,0,33,7), from base" in printed
     # mono and TLNet, from the base's weights: FINE_SHARE of its iterations (at least 40) in the
-    # proportions 0:1:4:1
+    # proportions 0:0:5:1
     recorded = json.loads((out / "plan.json").read_text())
-    assert recorded["stage_iters"] == {"base": [2, 3, 9, 2], "mono": [0, 7, 27, 6], "stereo": [0, 7, 27, 6]}
+    assert recorded["stage_iters"] == {"base": [2, 3, 9, 2], "mono": [0, 0, 33, 7], "stereo": [0, 0, 33, 7]}
     assert json.loads((out / "base" / "plan.json").read_text())["stage_iters"] == {"base": [2, 3, 9, 2]}
     # another --iterations in the same folder is refused (its models may be trained already)
     with pytest.raises(TLNetError, match="holds another plan"):
@@ -120,8 +120,8 @@ def test_the_demo_continues_mono_and_tlnet_from_one_base_model_unless_an_older_p
     plan = {"iterations": 16, "stage_iters": demo.stage_plan(16, DEMO)}
     demo._train_models(tmp_path, tmp_path / "data", [], False, {}, plan=plan)
     base = tmp_path / "base" / "final.pt"
-    assert runs == [("base", "mono", (2, 3, 9, 2), None), ("mono", "mono", (0, 7, 27, 6), base),
-                    ("stereo", "stereo", (0, 7, 27, 6), base)]
+    assert runs == [("base", "mono", (2, 3, 9, 2), None), ("mono", "mono", (0, 0, 33, 7), base),
+                    ("stereo", "stereo", (0, 0, 33, 7), base)]
     # a plan recorded before the base run trained both from scratch: replayed so
     runs.clear()
     demo._train_models(tmp_path / "old", tmp_path / "data", [], False, {},

@@ -84,7 +84,7 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
             f"stereo_align {r40['stereo_align']:.2f}") in printed
     report = (out / "report.md").read_text()
     assert "| stereo |" in report and "AP_LOC" in report and "replayed by `tlnet demo --iterations 60,40`" in report
-    assert json.loads((out / "stereo" / "plan.json").read_text())["stage_iters"] == {"stereo": [0, 7, 27, 6]}
+    assert json.loads((out / "stereo" / "plan.json").read_text())["stage_iters"] == {"stereo": [0, 0, 33, 7]}
     for mode in ("mono", "stereo"):
         res = json.loads((out / mode / "eval.json").read_text())
         assert set(res["Car"]) >= {"3d", "bev", "loc"} and res["meta"]["frames"] == 3

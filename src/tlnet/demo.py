@@ -34,15 +34,17 @@ ROWS = {"mono": ("mono", ()), "stereo": ("stereo", ()),
 PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 # The trainings: a mono model first (`base`, the preset's staged schedule), then mono and TLNet
 # each continue from its weights (`tlnet train --init`) for FINE_SHARE times its iterations,
-# in FINE_PROPORTIONS (no objectness-only stage: the objectness reads the left image alone in
-# both). The two rows then differ only in what the second image adds. Over three seeds each,
-# against both trained from scratch in the same time this lifts the aligned row's AP_3D@0.3 by
-# 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5 by 6
-# (docs/results.md, "The demo"). Under a time budget, the runs continued from the base model are
-# sized again once it is trained (:func:`replan_fine`): a trained model's steps cost less than
-# the untrained probe's, and the time that frees goes to them.
+# in FINE_PROPORTIONS. The two rows then differ only in what the second image adds. Over three
+# seeds each, against both trained from scratch in the same time this lifts the aligned row's
+# AP_3D@0.3 by 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5 by 6.
+# They skip the objectness-only stage (the objectness reads the left image alone in both) and
+# the RPN-only one (base trained the RPN; joint training adapts TLNet's to the fused crops):
+# against 0:1:4:1 in the same time (three seeds), mono 2.76 -> 5.10 and TLNet 4.13 -> 6.79
+# AP_3D@0.5, the aligned row within its spread (docs/results.md, "The demo"). Under a time budget, the runs continued from the base model are
+# sized again once it is trained (:func:`replan_fine`), from its logged steps: a few steps'
+# probe overestimates a long training's, and the time that frees goes to them.
 FINE_SHARE = 1.0
-FINE_PROPORTIONS = (0, 1, 4, 1)
+FINE_PROPORTIONS = (0, 0, 5, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
 
 
@@ -190,8 +192,8 @@ def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: flo
                                        "train", init=base) for m in MODES}
     logged = budget.logged_seconds(out / "base" / "metrics.csv")
     scale = 1.0
-    if all(k in logged for k in (2, 3, 4)):
-        measured = budget.seconds_per_iteration([0.0, logged[2], logged[3], logged[4]], FINE_PROPORTIONS)
+    if all(k + 1 in logged for k, share in enumerate(FINE_PROPORTIONS) if share > 0):
+        measured = budget.seconds_per_iteration([logged.get(k + 1, 0.0) for k in range(4)], FINE_PROPORTIONS)
         scale = measured / budget.seconds_per_iteration(seconds["mono"], FINE_PROPORTIONS)
     seconds = {m: [x * scale for x in v] for m, v in seconds.items()}
     left = plan["minutes"] * 60.0 - (time.time() - t0) - plan["rest_seconds"]
