@@ -21,7 +21,10 @@ from .atomic import atomic_write_text
 from .config import Config
 from .errors import TLNetError
 
-PROBE_STEPS = 4  # timed iterations of each of stages 1-3 (the first one of the probe is not counted)
+# timed iterations of each of stages 1-3 (the first one of the probe, and each stage's first
+# interval, are not counted): with 4 a stage, TLNet's step against mono's came out 1.0-1.3x off
+# from one demo to the next on the Zen 5
+PROBE_STEPS = 8
 MIN_ITERATIONS = 40  # a plan never trains fewer: the staged schedule needs a few steps a stage
 
 
