@@ -40,9 +40,10 @@ PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 # They skip the objectness-only stage (the objectness reads the left image alone in both) and
 # the RPN-only one (base trained the RPN; joint training adapts TLNet's to the fused crops):
 # against 0:1:4:1 in the same time (three seeds), mono 2.76 -> 5.10 and TLNet 4.13 -> 6.79
-# AP_3D@0.5, the aligned row within its spread (docs/results.md, "The demo"). Under a time budget, the runs continued from the base model are
-# sized again once it is trained (:func:`replan_fine`), from its logged steps: a few steps'
-# probe overestimates a long training's, and the time that frees goes to them.
+# AP_3D@0.5, the aligned row within its spread (docs/results.md, "The demo"). Under a time
+# budget, the runs continued from the base model are sized again once it is trained
+# (:func:`replan_fine`), from its logged steps: a few steps' probe misjudges a long
+# training's by up to a third.
 FINE_SHARE = 1.0
 FINE_PROPORTIONS = (0, 0, 5, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
@@ -179,10 +180,11 @@ def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t
 def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: float) -> dict:
     """``plan`` with its mono and TLNet runs sized again once the base model is trained, to
     the time left of the budget after the inference ``plan`` set aside (both for the same
-    iterations). A few steps' probe overestimates a long training's steps (on the Zen 5 by
-    about 1.3x: their shapes change every step, and the first steps of each shape cost
-    more), so the probes from the base's weights give only TLNet's cost against mono's, and
-    the base's own logged steps of the stages they train (a mono model) set the scale.
+    iterations). A few steps' probe misjudges a long training's steps (the base's logged
+    steps took 0.70-1.11 times the probe's on the Zen 5: a step's shapes change with its
+    anchors and boxes, and the machine's speed drifts), so the probes from the base's weights
+    give only TLNet's cost against mono's, and the base's own logged steps of the stages they
+    train (a mono model) set the scale.
     Recorded as ``fine_iterations``, ``fine_stage_seconds`` and ``probe_scale``."""
     from . import budget
     from .config import make_config
