@@ -163,7 +163,7 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
     (tmp_path / "base").mkdir()
     (tmp_path / "base" / "final.pt").touch()
     # its logged steps: 0.25 s an iteration in stages 2-4 (the jumps as a stage begins, e.g.
-    # a validation, are left out), half what the probe says of mono from its weights
+    # a validation, are left out); the probe, which would say 0.5, is not asked
     rows = [(20, 1, 5), (40, 1, 10), (60, 2, 100), (80, 2, 105), (100, 3, 200), (120, 3, 205), (140, 4, 300),
             (160, 4, 305)]
     (tmp_path / "base" / "metrics.csv").write_text("iteration,stage,seconds\n" + "".join(
@@ -171,11 +171,12 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
     assert budget.logged_seconds(tmp_path / "base" / "metrics.csv") == {1: 0.25, 2: 0.25, 3: 0.25, 4: 0.25}
     new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=plan, t0=t0)
     base = tmp_path / "base" / "final.pt"
-    assert probes == [("mono", base), ("stereo", base)]
-    # the probes scaled by 0.25 / 0.5: 0.95 x (600 - 100 - 20 s) over 0.25 + 0.5 s an iteration
-    # of the two, 608 each (to the second, since the test's own time counts against the budget)
+    assert probes == []
+    # mono's logged 0.25 s and TLNet's twice that (demo.STEREO_STEP_COST): 0.95 x (600 - 100 -
+    # 20 s) over 0.25 + 0.5 s an iteration of the two, 608 each (to the second, since the test's
+    # own time counts against the budget)
     fine = new["fine_iterations"]
-    assert new["probe_scale"] == pytest.approx(0.5) and new["fine_stage_seconds"]["stereo"] == [0.5] * 4
+    assert demo.STEREO_STEP_COST == 2.0 and new["fine_stage_seconds"]["stereo"] == [0.5] * 4
     assert 600 <= fine <= 608 and new["stage_iters"]["mono"] == new["stage_iters"]["stereo"]
     assert sum(new["stage_iters"]["mono"]) == fine and new["stage_iters"]["base"] == plan["stage_iters"]["base"]
     assert runs == [("mono", new["stage_iters"]["mono"]), ("stereo", new["stage_iters"]["stereo"])]
@@ -188,6 +189,13 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
     replayed = {"iterations": 100, "stage_iters": demo.stage_plan(100, DEMO, 250)}
     assert demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=replayed, t0=t0) is replayed
     assert probes == [] and sum(replayed["stage_iters"]["stereo"]) == 250
+    # a base without a log: mono probed from its weights (0.5 s), TLNet twice that: 304 each
+    (tmp_path / "base" / "metrics.csv").unlink()
+    (tmp_path / "plan.json").unlink()
+    for run in ("mono", "stereo"):
+        (tmp_path / run).mkdir(exist_ok=True)
+    new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=plan, t0=t0)
+    assert probes == [("mono", base)] and 300 <= new["fine_iterations"] <= 304
 
 
 def test_demo_iterations_take_n_or_n_comma_m(tmp_path, capsys):

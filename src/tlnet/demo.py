@@ -47,6 +47,11 @@ PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 FINE_SHARE = 1.0
 FINE_PROPORTIONS = (0, 0, 5, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
+# TLNet's step against mono's when the runs after base are sized: the backbone and the crops run
+# on both images and the heads once, so about twice at most. The demo's runs took 1.43-1.77x;
+# a few steps' probe said 1.08-2.1x, and a plan from its 1.08 overran the 10 minutes (fp32, Zen 5;
+# docs/results.md, "The demo"). The bound keeps the demo within its budget.
+STEREO_STEP_COST = 2.0
 
 
 def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,
@@ -180,24 +185,21 @@ def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t
 def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: float) -> dict:
     """``plan`` with its mono and TLNet runs sized again once the base model is trained, to
     the time left of the budget after the inference ``plan`` set aside (both for the same
-    iterations). A few steps' probe misjudges a long training's steps (the base's logged
-    steps took 0.70-1.11 times the probe's on the Zen 5: a step's shapes change with its
-    anchors and boxes, and the machine's speed drifts), so the probes from the base's weights
-    give only TLNet's cost against mono's, and the base's own logged steps of the stages they
-    train (a mono model) set the scale.
-    Recorded as ``fine_iterations``, ``fine_stage_seconds`` and ``probe_scale``."""
+    iterations). Mono's steps are the base's own logged ones of the stages the runs train (a
+    few steps' probe misjudged them by 0.70-1.11x on the Zen 5: a step's shapes change with
+    its anchors and boxes, and the machine's speed drifts); TLNet's are
+    :data:`STEREO_STEP_COST` times those. A base without a log (an older run) is probed from
+    its weights instead. Recorded as ``fine_iterations`` and ``fine_stage_seconds``."""
     from . import budget
     from .config import make_config
 
-    base = out / "base" / "final.pt"
-    seconds = {m: budget.probe_seconds(make_config("demo", [f"train.seed={seed}", *overrides], mode=m), data,
-                                       "train", init=base) for m in MODES}
     logged = budget.logged_seconds(out / "base" / "metrics.csv")
-    scale = 1.0
     if all(k + 1 in logged for k, share in enumerate(FINE_PROPORTIONS) if share > 0):
-        measured = budget.seconds_per_iteration([logged.get(k + 1, 0.0) for k in range(4)], FINE_PROPORTIONS)
-        scale = measured / budget.seconds_per_iteration(seconds["mono"], FINE_PROPORTIONS)
-    seconds = {m: [x * scale for x in v] for m, v in seconds.items()}
+        mono = [logged.get(k + 1, 0.0) for k in range(4)]
+    else:
+        mono = budget.probe_seconds(make_config("demo", [f"train.seed={seed}", *overrides], mode="mono"), data,
+                                    "train", init=out / "base" / "final.pt")
+    seconds = {"mono": mono, "stereo": [STEREO_STEP_COST * x for x in mono]}
     left = plan["minutes"] * 60.0 - (time.time() - t0) - plan["rest_seconds"]
     per_iteration = [budget.seconds_per_iteration(seconds[m], FINE_PROPORTIONS) for m in MODES]
     fine = budget.plan_total(0.95 * left, per_iteration)
@@ -205,7 +207,7 @@ def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: flo
     lines = [line for line in plan.get("lines", []) if line.startswith("base")]
     lines += [budget.plan_line(m, stages, seconds[m], FINE_PROPORTIONS) + f" (sized after base, {left:.0f} s left)"
               for m in MODES]
-    return {**plan, "fine_iterations": fine, "fine_stage_seconds": seconds, "probe_scale": scale, "lines": lines,
+    return {**plan, "fine_iterations": fine, "fine_stage_seconds": seconds, "lines": lines,
             "stage_iters": {**plan["stage_iters"], "mono": stages, "stereo": stages}}
 
 
