@@ -49,8 +49,8 @@ FINE_PROPORTIONS = (0, 0, 5, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
 # TLNet's step against mono's when the runs after base are sized: the backbone and the crops run
 # on both images and the heads once, so about twice at most. The demo's runs took 1.43-1.77x;
-# a few steps' probe said 1.08-2.1x, and a plan from its 1.08 overran the 10 minutes (fp32, Zen 5;
-# docs/results.md, "The demo"). The bound keeps the demo within its budget.
+# a few steps' probe said 1.08-2.1x, and a plan from its 1.08 would have run an fp32 demo for
+# 12.7 minutes (Zen 5; docs/results.md, "The demo"). The bound keeps the demo within budget.
 STEREO_STEP_COST = 2.0
 
 
