@@ -200,7 +200,8 @@ def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: flo
         mono = budget.probe_seconds(make_config("demo", [f"train.seed={seed}", *overrides], mode="mono"), data,
                                     "train", init=out / "base" / "final.pt")
     seconds = {"mono": mono, "stereo": [STEREO_STEP_COST * x for x in mono]}
-    left = plan["minutes"] * 60.0 - (time.time() - t0) - plan["rest_seconds"]
+    # a plan recorded before the second sizing has no rest: a minute, about the demo's inference
+    left = plan["minutes"] * 60.0 - (time.time() - t0) - plan.get("rest_seconds", 60.0)
     per_iteration = [budget.seconds_per_iteration(seconds[m], FINE_PROPORTIONS) for m in MODES]
     fine = budget.plan_total(0.95 * left, per_iteration)
     stages = budget.split_schedule(fine, FINE_PROPORTIONS)
