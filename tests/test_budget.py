@@ -189,13 +189,13 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
     replayed = {"iterations": 100, "stage_iters": demo.stage_plan(100, DEMO, 250)}
     assert demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=replayed, t0=t0) is replayed
     assert probes == [] and sum(replayed["stage_iters"]["stereo"]) == 250
-    # a base without a log: mono probed from its weights (0.5 s), TLNet twice that: 304 each
+    # a base without a log: mono probed from its weights (0.5 s), TLNet twice that; a plan
+    # recorded without its rest sets a minute aside: 0.95 x (600 - 100 - 60 s) / 1.5 s, 278 each
     (tmp_path / "base" / "metrics.csv").unlink()
     (tmp_path / "plan.json").unlink()
-    for run in ("mono", "stereo"):
-        (tmp_path / run).mkdir(exist_ok=True)
-    new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=plan, t0=t0)
-    assert probes == [("mono", base)] and 300 <= new["fine_iterations"] <= 304
+    older = {k: v for k, v in plan.items() if k != "rest_seconds"}
+    new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=older, t0=t0)
+    assert probes == [("mono", base)] and 274 <= new["fine_iterations"] <= 278
 
 
 def test_demo_iterations_take_n_or_n_comma_m(tmp_path, capsys):
