@@ -96,7 +96,7 @@ def main(argv=None) -> None:
                 # under model.refine_context the head also reads the grown crops
                 head_in = (model.roi_features(feat, boxes, inp, "refine", rois) if cfg.model.refine_context
                            else model.fuse_crops(*refine_crops, "refine"))
-                cls, box, ori, _ = model.run_refine(head_in, model.geometry_inputs(boxes, inp, rois))
+                cls, box, ori = model.run_refine(head_in, model.geometry_inputs(boxes, inp, rois))
                 sums["refine p"][k] += torch.softmax(cls, 1)[:, 1].sum().item()
                 logits, _ = model.run_head(model.rpn, model.fuse_crops(*rpn_crops, "rpn"))
                 sums["rpn p"][k] += torch.softmax(logits, 1)[:, 1].sum().item()

@@ -70,8 +70,7 @@ def test_head_graphs_with_geometry_context_and_classes_equal_the_modules(tmp_pat
     from tlnet.checkpoint import save_checkpoint
 
     cfg = make_config("tiny", mode=mode, overrides=["model.refine_geometry=true", "model.refine_context=1.5",
-                                                    "model.classes=Car,Pedestrian,Cyclist",
-                                                    "model.depth_confidence=1"])
+                                                    "model.classes=Car,Pedestrian,Cyclist"])
     torch.manual_seed(0)
     model = TLNet(cfg.model).eval()
     save_checkpoint(tmp_path / "m.pt", model, torch.optim.SGD(model.parameters(), lr=0.1), cfg, 0)
@@ -92,7 +91,7 @@ def test_head_graphs_with_geometry_context_and_classes_equal_the_modules(tmp_pat
             assert [tuple(o.shape) for o in got] == [tuple(w.shape) for w in want]
             for o, w in zip(got, want):
                 np.testing.assert_allclose(o.numpy(), w.numpy(), atol=1e-5, rtol=1e-4)
-    assert [tuple(o.shape) for o in onnx_model._run("refine", inputs)] == [(7, 4), (7, 18), (7, 6), (7, 3)]
+    assert [tuple(o.shape) for o in onnx_model._run("refine", inputs)] == [(7, 4), (7, 18), (7, 6)]
 
 
 def test_export_folder_is_checked(exported, tmp_path):

@@ -99,8 +99,7 @@ OFFICIAL = ["model.coherence=official", "model.fused_maps=official"]
 @pytest.mark.parametrize("mode,fusion,extra", [("mono", "reweight", []), ("stereo", "reweight", []),
                                               ("stereo", "reweight", OFFICIAL),
                                               ("stereo", "reweight", ["model.coherence_pool=2,3"]),
-                                              ("stereo", "concat", []), ("stereo", "add", []),
-                                              ("mono", "reweight", ["model.depth_confidence=1"])])
+                                              ("stereo", "concat", []), ("stereo", "add", [])])
 def test_shapes_through_every_stage(scene, mode, fusion, extra):
     cfg = make_config("tiny", [f"model.fusion_rpn={fusion}", f"model.fusion_refine={fusion}"] + extra, mode=mode).model
     model = TLNet(cfg)
@@ -110,8 +109,7 @@ def test_shapes_through_every_stage(scene, mode, fusion, extra):
     pool5, feat = model.backbone(inp.images)
     assert pool5.shape == (inp.images.shape[0], 16, 2, 6) and feat.shape == (inp.images.shape[0], 8, 64, 192)
     losses = model.forward_train(inp, 3, np.random.default_rng(0))
-    assert set(losses) == {"objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori",
-                           *(["refine_depth_scale"] if cfg.depth_confidence else [])}
+    assert set(losses) == {"objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori"}
     assert all(torch.isfinite(v) for v in losses.values())
     sum(losses.values()).backward()
     first = model.backbone.blocks[0][0].weight.grad
@@ -133,10 +131,10 @@ def test_stereo_gradients_flow_through_both_images(scene):
     assert images.grad[0].abs().sum() > 0 and images.grad[1].abs().sum() > 0
 
 
-@pytest.mark.parametrize("mode,extra", [("mono", []), ("stereo", []), ("mono", ["model.depth_confidence=1"])])
-def test_few_iterations_lower_each_loss(scene, mode, extra):
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_few_iterations_lower_each_loss(scene, mode):
     torch.manual_seed(0)
-    cfg = make_config("tiny", ["model.dropout=0", "train.lr=3e-3", *extra], mode=mode)
+    cfg = make_config("tiny", ["model.dropout=0", "train.lr=3e-3"], mode=mode)
     cfg.model.anchor_size = (1.5, 1.65, 4.0)
     model = TLNet(cfg.model)
     inp = make_input(KittiDataset(scene, "train", stereo=mode == "stereo")[0], cfg.model)
@@ -404,38 +402,3 @@ def test_training_proposals_run_the_rpn_as_at_inference(scene):
     with torch.no_grad():
         logits, deltas = model.run_head(model.rpn, model.roi_features(rpn_map, None, inp, "rpn", rois))
     np.testing.assert_array_equal(a, proposals(anchors, logits, deltas, cfg.model, labels)[0])
-
-
-def test_laplace_scale_loss_is_least_at_the_mean_absolute_error():
-    from tlnet.model.losses import laplace_scale_loss
-
-    err = torch.tensor([1.0, -3.0, 2.0])  # mean |error| 2 m
-    log_b = torch.full((3,), math.log(2.0), requires_grad=True)
-    loss = laplace_scale_loss(log_b, err)
-    assert float(loss.detach()) == pytest.approx(1 + math.log(2.0))  # |e| / b + log b, averaged
-    loss.backward()
-    np.testing.assert_allclose(log_b.grad.numpy(), [0.5 / 3, -0.5 / 3, 0.0], atol=1e-6)  # (1 - |e| / b) / 3
-    assert log_b.grad.sum().abs() < 1e-6  # a shared scale is optimal at b = 2
-    for other in (1.5, 2.5):
-        assert float(laplace_scale_loss(torch.full((3,), math.log(other)), err)) > float(loss.detach())
-    err.requires_grad_(True)
-    assert not laplace_scale_loss(torch.zeros(3), err).requires_grad  # the box regression is not taught by it
-
-
-def test_depth_confidence_scales_each_score_by_the_chance_its_depth_is_within_the_tolerance():
-    from tlnet.model.postprocess import depth_confidence, refined_boxes
-
-    np.testing.assert_allclose(depth_confidence([math.log(1.0), math.log(0.5), math.log(4.0)], 2.0),
-                               [1 - math.exp(-2), 1 - math.exp(-4), 1 - math.exp(-0.5)])
-    cfg = make_config("tiny", ["model.classes=Car,Pedestrian", "model.depth_confidence=1"]).model
-    props = np.array([[0.0, 1.5, 20.0, 1.5, 1.6, 3.9, 0.0], [3.0, 1.5, 30.0, 1.5, 1.6, 3.9, 0.5]])
-    cls = torch.log(torch.tensor([[0.2, 0.5, 0.3], [0.1, 0.3, 0.6]]))
-    scale = torch.log(torch.tensor([[0.5, 2.0], [1.0, 0.25]]))  # per class, metres
-    boxes, scores, labels = refined_boxes(props, cls, torch.zeros(2, 12), torch.zeros(2, 4), cfg, scale)
-    assert labels.tolist() == [0, 0, 1, 1]
-    np.testing.assert_allclose(scores, [0.5 * (1 - math.exp(-2)), 0.3 * (1 - math.exp(-1)),
-                                        0.3 * (1 - math.exp(-0.5)), 0.6 * (1 - math.exp(-4))], rtol=1e-6)
-    np.testing.assert_allclose(boxes[:, :6], np.concatenate([props, props])[:, :6])  # only the score moves
-    cfg.depth_confidence = 0.0
-    _, plain, _ = refined_boxes(props, cls, torch.zeros(2, 12), torch.zeros(2, 4), cfg, scale)
-    np.testing.assert_allclose(plain, [0.5, 0.3, 0.3, 0.6], rtol=1e-6)

@@ -429,14 +429,14 @@ def test_the_refinement_reads_the_boxes_geometry_when_asked(scene):
             np.testing.assert_allclose(geo.numpy(), np.column_stack([
                 np.log(inp.gt_boxes[:, 3:6]), np.log(inp.gt_boxes[:, 2] / 20),
                 np.log((left[:, 3] - left[:, 1]) / 64), np.log((left[:, 4] - left[:, 2]) / 64)]), atol=1e-5)
-            cls, box, ori, _ = model.run_refine(x, geo)
+            cls, box, ori = model.run_refine(x, geo)
             longer = geo.clone()
             longer[:, 2] += math.log(2.0)  # the same crops, a box twice as long
-            cls2, _, _, _ = model.run_refine(x, longer)
+            cls2, _, _ = model.run_refine(x, longer)
             # the geometry enters through the first layer's last 6 columns only
             model.refine.trunk[0].weight[:, -GEOMETRY_FEATURES:] = 0
-            cls3, _, _, _ = model.run_refine(x, geo)
-            cls4, _, _, _ = model.run_refine(x, longer)
+            cls3, _, _ = model.run_refine(x, geo)
+            cls4, _, _ = model.run_refine(x, longer)
             with pytest.raises(ValueError, match="got 5"):
                 model.run_refine(x, geo[:, :5])
         assert cls.shape == (4, 4) and box.shape == (4, 18) and ori.shape == (4, 6)
@@ -516,7 +516,7 @@ def test_the_refinement_reads_a_grown_crop_when_asked(scene, mode):
                 wide = model.fuse_crops(*model.roi_crops(feat, inp.gt_boxes, inp, "refine",
                                                          grow_rois(model.project_rois(inp.gt_boxes, inp), k)),
                                         "refine")
-                cls, box, ori, _ = model.run_refine(feats[k], None)
+                cls, box, ori = model.run_refine(feats[k], None)
     c = feats[0.0].shape[1]
     assert feats[2.0].shape == (feats[0.0].shape[0], 2 * c, *feats[0.0].shape[2:])
     torch.testing.assert_close(feats[2.0][:, :c], feats[0.0], rtol=0, atol=0)  # same seed, same weights

@@ -166,11 +166,6 @@ class ModelConfig:
     # else >= 1
     refine_context: float = 0.0
     orientation: str = "local"  # "local": vector of alpha (paper); "global": of ry (official code)
-    # beyond the paper: the refinement also learns the Laplace scale b of its depth error
-    # (metres), and each detection's score becomes p_class * P(|depth error| < this many
-    # metres) = p_class * (1 - exp(-t / b)), so a box the head places surely ranks above one it
-    # places by guess (as GUPNet scores its boxes). 0: off, class probability only (the paper)
-    depth_confidence: float = 0.0
     final_nms_iou: float = 0.01  # axis-aligned BEV IoU, as the official code
     final_topk: int = 100
     score_threshold: float = 0.05
@@ -591,7 +586,6 @@ MODEL_RULES = {
     "refine_geometry": _FLAG,
     "refine_context": ((lambda v: _is_number(v) and (v == 0 or v >= 1)), "0 (off) or a number >= 1"),
     "orientation": _one_of("local", "global"),
-    "depth_confidence": _non_negative(),
     "final_nms_iou": _IOU,
     "final_topk": _integer(1),
     "score_threshold": _between(0, 1),

@@ -160,14 +160,13 @@ def export_onnx(checkpoint, out_dir, force: bool = False, opset: int = OPSET) ->
             # the heads take *inputs: one entry for the whole tuple
             dynamic = None if name == "backbone" else (tuple({0: rois} for _ in args),)
             path = tmp / f"{name}.onnx"
-            outputs = GRAPH_OUTPUTS[name] + (["depth_scale"] if name == "refine" and m.depth_confidence else [])
             with warnings.catch_warnings(), torch.no_grad():
                 warnings.simplefilter("ignore")
                 torch.onnx.export(modules[name], args, str(path), input_names=list(example[name]),
-                                  output_names=outputs, opset_version=opset, dynamic_shapes=dynamic,
+                                  output_names=GRAPH_OUTPUTS[name], opset_version=opset, dynamic_shapes=dynamic,
                                   dynamo=True, external_data=False, verbose=False, report=False)
             meta_graphs[name] = {"file": path.name, "sha256": _sha256(path), "inputs": shapes[name],
-                                 "outputs": outputs}
+                                 "outputs": GRAPH_OUTPUTS[name]}
         meta = {"format": EXPORT_FORMAT, "checkpoint": os.fspath(Path(checkpoint).resolve()),
                 "checkpoint_format": state["format"], "iteration": state["iteration"], "mode": m.mode,
                 "input_size": [m.image_width, m.image_height], "pixel_mean": list(m.pixel_mean),
@@ -304,8 +303,7 @@ class OnnxTLNet(TLNet):
         return self.run_rpn(x, labels)  # one graph holds both branches
 
     def run_refine(self, x, geometry=None) -> tuple:
-        out = tuple(self._run("refine", list(x) + ([geometry] if geometry is not None else [])))
-        return out if len(out) == 4 else (*out, None)
+        return tuple(self._run("refine", list(x) + ([geometry] if geometry is not None else [])))
 
     def features(self, frames):
         raise TLNetError("an ONNX model runs inference only (no training, no feature maps of its own)")

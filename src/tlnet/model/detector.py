@@ -44,7 +44,7 @@ from .backbone import VGGPyramid
 from .coherence import fuse, fused_channels
 from .heads import GEOMETRY_FEATURES, RefineHead, RPNHead, box_geometry
 from .inputs import FrameInput, Targets, make_input, preprocess, stack_images, to_input_coords
-from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, laplace_scale_loss, smooth_l1
+from .losses import REFINE_BOX_WEIGHT, REFINE_ORI_WEIGHT, RPN_REG_WEIGHT, balanced_ce, smooth_l1
 from .losses import objectness_loss as _objectness_loss
 from .matching import depth_jitter, refine_targets, rpn_targets, sample, sample_rpn
 from .postprocess import (after_alignment, class_rows, nms_topk, pre_nms_rows, proposals, refined_boxes, rescore,
@@ -98,7 +98,7 @@ class TLNet(nn.Module):
         ref_c *= 2 if cfg.refine_context else 1  # the grown crops' channels join the tight ones'
         self.refine = RefineHead(ref_c * cfg.refine_roi_size ** 2, len(cfg.classes), cfg.refine_fc,
                                  cfg.refine_fc_layers, cfg.dropout,
-                                 GEOMETRY_FEATURES if cfg.refine_geometry else 0, cfg.depth_confidence > 0)
+                                 GEOMETRY_FEATURES if cfg.refine_geometry else 0)
         for m in (self.objectness, self.bottleneck[0]):
             nn.init.xavier_uniform_(m.weight)
             nn.init.zeros_(m.bias)
@@ -143,10 +143,8 @@ class TLNet(nn.Module):
 
     def run_refine(self, x: torch.Tensor, geometry=None) -> tuple:
         """The refinement head on :meth:`refine_features`' output: ((N, C + 1) class logits,
-        (N, 6C) box deltas, (N, 2C) orientation vectors, (N, C) log depth-error scales or None
-        without ``depth_confidence``), float32."""
-        out = self.run_head(self.refine, x, geometry)  # the head checks geometry against its build
-        return out if len(out) == 4 else (*out, None)
+        (N, 6C) box deltas, (N, 2C) orientation vectors), float32."""
+        return self.run_head(self.refine, x, geometry)  # the head checks geometry against its build
 
     def run_rpn(self, x: torch.Tensor, labels: np.ndarray) -> tuple:
         """The RPN head on (A, ...) RoI features of anchors of classes (A,): ((A, 2) logits,
@@ -428,7 +426,7 @@ class TLNet(nn.Module):
             if len(anchors) == 0:
                 losses.update(rpn_cls=zero, rpn_reg=zero)
                 if stage >= 3:
-                    losses.update(self._refine_zeros(zero))
+                    losses.update(refine_cls=zero, refine_box=zero, refine_ori=zero)
                 return losses
             # every anchor is projected once; the sampled ones and (stage 3) all of them are cropped
             rois = self.project_rois(anchors, inp)
@@ -463,10 +461,6 @@ class TLNet(nn.Module):
                                                                torch.from_numpy(t).float().to(self.device))
         return losses
 
-    def _refine_zeros(self, zero) -> dict:
-        terms = ("refine_cls", "refine_box", "refine_ori") + (("refine_depth_scale",) if self.cfg.depth_confidence else ())
-        return dict.fromkeys(terms, zero)
-
     def _refine_losses(self, inp: FrameInput, tgt: Targets, props: np.ndarray, ref_map, zero) -> dict:
         """The refinement's three terms on a sampled mini-batch of the (K, 7) training proposals
         (:meth:`training_proposals`) and the ground truths, plus the ground truths slid in depth
@@ -483,15 +477,15 @@ class TLNet(nn.Module):
             reg_boxes = np.concatenate([props[pos_idx], jitter], axis=0)
             reg_gt = np.concatenate([best[pos_idx], jitter_gt])
         if len(sel) == 0:
-            return self._refine_zeros(zero)
+            return {"refine_cls": zero, "refine_box": zero, "refine_ori": zero}
         with self._part("refinement RoIAlign + fusion"):
             x, geo = self.refine_features(ref_map, np.concatenate([props[sel], jitter], axis=0), inp)
         with self._part("refinement head + loss"):
-            cls, box, ori, depth_scale = self.run_refine(x, geo)
+            cls, box, ori = self.run_refine(x, geo)
             labels = torch.zeros(len(sel), dtype=torch.long, device=self.device)
             # label k + 1 = cfg.classes[k]; 0 background
             labels[: len(pos_idx)] = torch.from_numpy(gt_labels[best[pos_idx]] + 1).to(self.device)
-            losses = {**self._refine_zeros(zero), "refine_cls": balanced_ce(cls[: len(sel)], labels)}
+            losses = {"refine_cls": balanced_ce(cls[: len(sel)], labels), "refine_box": zero, "refine_ori": zero}
             if len(reg_boxes):
                 t = torch.from_numpy(encode_refine(reg_boxes, gt[reg_gt], cfg.orientation)).float()
                 t = t.to(self.device)
@@ -502,14 +496,6 @@ class TLNet(nn.Module):
                 row_cls = gt_labels[reg_gt]
                 losses["refine_box"] = REFINE_BOX_WEIGHT * smooth_l1(class_rows(box[rows], row_cls, 6), t[:, :6])
                 losses["refine_ori"] = REFINE_ORI_WEIGHT * smooth_l1(class_rows(ori[rows], row_cls, 2), t[:, 6:])
-                if depth_scale is not None and len(pos_idx):
-                    # the sampled proposals only (not the slid copies): the boxes inference
-                    # scores. Depth error in metres: the dz delta's error times the extent it
-                    # is relative to (encode_refine)
-                    n, ext = len(pos_idx), torch.from_numpy(to_axis_aligned(props[pos_idx])[:, 5]).float()
-                    dz = class_rows(box[:n], row_cls[:n], 6)[:, 2] - t[:n, 2]
-                    losses["refine_depth_scale"] = laplace_scale_loss(
-                        class_rows(depth_scale[:n], row_cls[:n], 1)[:, 0], dz * ext.to(dz.device))
         return losses
 
     def training_proposals(self, anchors: np.ndarray, anchor_labels: np.ndarray, rois: torch.Tensor,
@@ -575,8 +561,8 @@ class TLNet(nn.Module):
         with self._part("refinement RoIAlign (+ fusion)"):
             x, geo = self.refine_features(ref_map, props, inp)
         with self._part("refinement head + decoding + NMS"):
-            cls, box, ori, depth_scale = self.run_refine(x, geo)
-            refined = refined_boxes(props, cls, box, ori, cfg, depth_scale)
+            cls, box, ori = self.run_refine(x, geo)
+            refined = refined_boxes(props, cls, box, ori, cfg)
             boxes, scores, labels = select(*refined, cfg)
         if self.stereo and cfg.stereo_align and len(boxes):
             with self._part("stereo depth alignment"):

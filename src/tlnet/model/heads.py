@@ -62,12 +62,11 @@ def box_geometry(boxes: torch.Tensor, rois: torch.Tensor) -> torch.Tensor:
 
 class RefineHead(nn.Module):
     """Class logits (background + C classes), box offsets (dC, dS: 6 per class) and
-    orientation vector (2 per class); with ``depth_scale``, also (N, C) log Laplace scales of
-    the refined depth's error in metres (``model.depth_confidence``). ``extra`` more inputs (:func:`box_geometry`) join the
+    orientation vector (2 per class). ``extra`` more inputs (:func:`box_geometry`) join the
     flattened crops when given to :meth:`forward`."""
 
     def __init__(self, in_features: int, num_classes: int = 1, width: int = 2048, layers: int = 3,
-                 dropout: float = 0.5, extra: int = 0, depth_scale: bool = False):
+                 dropout: float = 0.5, extra: int = 0):
         super().__init__()
         self.extra = extra
         self.trunk = _mlp(in_features + extra, width, layers, dropout)
@@ -76,8 +75,6 @@ class RefineHead(nn.Module):
         # values per class; one class keeps the single-class layout)
         self.box = nn.Linear(width, 6 * num_classes)
         self.ori = nn.Linear(width, 2 * num_classes)
-        # per class: log of the Laplace scale (metres) of the refined depth's error
-        self.depth_scale = nn.Linear(width, num_classes) if depth_scale else None
         _init(self)
 
     def forward(self, x, extra=None):
@@ -89,9 +86,7 @@ class RefineHead(nn.Module):
         if self.extra:
             x = torch.cat([x, extra.to(x)], dim=1)  # the crops first, the geometry last
         h = self.trunk(x)
-        if self.depth_scale is None:
-            return self.cls(h), self.box(h), self.ori(h)
-        return self.cls(h), self.box(h), self.ori(h), self.depth_scale(h)
+        return self.cls(h), self.box(h), self.ori(h)
 
 
 def _init(module):

@@ -15,7 +15,7 @@ REFINE_BOX_WEIGHT = 2.0
 REFINE_ORI_WEIGHT = 1.0
 SMOOTH_L1_BETA = 0.1
 
-LOSS_NAMES = ("objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori", "refine_depth_scale")
+LOSS_NAMES = ("objectness", "rpn_cls", "rpn_reg", "refine_cls", "refine_box", "refine_ori")
 
 
 def balanced_ce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -32,15 +32,6 @@ def balanced_ce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
 def smooth_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Smooth L1 summed over a row's values, averaged over rows."""
     return F.smooth_l1_loss(pred, target, beta=SMOOTH_L1_BETA, reduction="none").sum(dim=1).mean()
-
-
-def laplace_scale_loss(log_scale: torch.Tensor, error: torch.Tensor) -> torch.Tensor:
-    """Negative log-likelihood (less its constant) of the (N,) absolute errors ``error`` under
-    Laplace distributions of scales exp(``log_scale``) (N,), averaged: minimised where the
-    scale is the expected absolute error. The errors carry no gradient: the scale learns how
-    far off a box is, without teaching the box regression to give up on hard boxes."""
-    s = log_scale.clamp(-5.0, 5.0)
-    return (error.detach().abs() * torch.exp(-s) + s).mean()
 
 
 def objectness_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

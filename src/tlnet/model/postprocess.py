@@ -86,29 +86,19 @@ def class_rows(x: torch.Tensor, labels, width: int) -> torch.Tensor:
     return x.reshape(len(x), x.shape[1] // width, width)[torch.arange(len(x), device=x.device), idx]
 
 
-def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor, cfg: ModelConfig,
-               depth_scale=None) -> tuple:
+def detections(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor, cfg: ModelConfig) -> tuple:
     """Refinement outputs of (K, 7) proposals -> ((N, 7) boxes, (N,) float64 scores, (N,)
     class indices): for each class, its score, its box deltas, BEV NMS, top ``final_topk``
     and ``score_threshold``; the classes' detections are then ordered by score."""
-    return select(*refined_boxes(props, cls, box, ori, cfg, depth_scale), cfg)
-
-
-def depth_confidence(log_scale, tolerance: float) -> np.ndarray:
-    """P(|error| < tolerance) under Laplace distributions of scales exp(``log_scale``): (N,)
-    float64 in (0, 1]. Scales are clamped as in training (``laplace_scale_loss``)."""
-    b = np.exp(np.clip(np.asarray(log_scale, np.float64), -5.0, 5.0))
-    return -np.expm1(-tolerance / b)
+    return select(*refined_boxes(props, cls, box, ori, cfg), cfg)
 
 
 def refined_boxes(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: torch.Tensor,
-                  cfg: ModelConfig, depth_scale=None) -> tuple:
+                  cfg: ModelConfig) -> tuple:
     """Every proposal decoded for every class, before any NMS: ((C * K, 7) boxes, (C * K,)
     float64 scores, (C * K,) class indices), class by class (C = number of classes). With
     ``cfg.class_assign == "best"`` only each proposal's most probable non-background class is
-    kept: at most K rows, still class by class (ties go to the first class). With ``depth_scale``
-    (K, C) (``cfg.depth_confidence`` > 0) each score is the class probability times
-    :func:`depth_confidence`."""
+    kept: at most K rows, still class by class (ties go to the first class)."""
     probs = torch.softmax(cls, 1).cpu()
     best = probs[:, 1:].argmax(1).numpy() if cfg.class_assign == "best" else None
     out_boxes, out_scores, out_labels = [], [], []
@@ -117,11 +107,7 @@ def refined_boxes(props: np.ndarray, cls: torch.Tensor, box: torch.Tensor, ori: 
         rows, idx = np.full(len(mine), k), torch.as_tensor(mine, device=box.device)
         deltas = torch.cat([class_rows(box[idx], rows, 6), class_rows(ori[idx], rows, 2)], 1).double().cpu().numpy()
         out_boxes.append(decode_refine(props[mine], deltas, cfg.orientation))
-        scores = probs[mine, 1 + k].numpy().astype(np.float64)
-        if depth_scale is not None and cfg.depth_confidence > 0:
-            scores = scores * depth_confidence(class_rows(depth_scale[idx], rows, 1)[:, 0].cpu().numpy(),
-                                               cfg.depth_confidence)
-        out_scores.append(scores)
+        out_scores.append(probs[mine, 1 + k].numpy().astype(np.float64))
         out_labels.append(rows.astype(np.int64))
     return tuple(np.concatenate(a) for a in (out_boxes, out_scores, out_labels))
 
