@@ -87,9 +87,10 @@ def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, ca
     assert trained == {"mono": (2, 3, 9, 2)}  # the base run, a mono model
     printed = capsys.readouterr().out
     assert "demo plan: base: 16 iterations (2,3,9,2)" in printed
-    assert "demo plan: stereo: 40 iterations (0,0,33,7), from base" in printed
-    # mono and TLNet, from the base's weights: FINE_SHARE of its iterations (at least 40) in the
-    # proportions 0:0:5:1
+    assert "demo plan: stereo: 40 iterations (0,0,33,7), from mono" in printed
+    assert "demo plan: mono: 40 iterations (0,0,33,7), from base" in printed
+    # mono from the base's weights, TLNet from mono's: FINE_SHARE of its iterations (at least
+    # 40) in the proportions 0:0:5:1
     recorded = json.loads((out / "plan.json").read_text())
     assert recorded["stage_iters"] == {"base": [2, 3, 9, 2], "mono": [0, 0, 33, 7], "stereo": [0, 0, 33, 7]}
     assert json.loads((out / "base" / "plan.json").read_text())["stage_iters"] == {"base": [2, 3, 9, 2]}
@@ -107,7 +108,7 @@ def test_the_demo_replays_a_number_of_iterations_and_keeps_its_plan(tmp_path, ca
     assert trained == {"mono": (1, 1, 1, 1)}
 
 
-def test_the_demo_continues_mono_and_tlnet_from_one_base_model_unless_an_older_plan_says_otherwise(
+def test_the_demo_continues_mono_from_a_base_model_and_tlnet_from_mono_unless_an_older_plan_says_otherwise(
         tmp_path, monkeypatch):
     import time
 
@@ -119,9 +120,9 @@ def test_the_demo_continues_mono_and_tlnet_from_one_base_model_unless_an_older_p
         (run_dir.name, cfg.model.mode, tuple(cfg.train.stage_iters), kw.get("init"))))
     plan = {"iterations": 16, "stage_iters": demo.stage_plan(16, DEMO)}
     demo._train_models(tmp_path, tmp_path / "data", [], False, {}, plan=plan)
-    base = tmp_path / "base" / "final.pt"
+    base, mono = tmp_path / "base" / "final.pt", tmp_path / "mono" / "final.pt"
     assert runs == [("base", "mono", (2, 3, 9, 2), None), ("mono", "mono", (0, 0, 33, 7), base),
-                    ("stereo", "stereo", (0, 0, 33, 7), base)]
+                    ("stereo", "stereo", (0, 0, 33, 7), mono)]
     # a plan recorded before the base run trained both from scratch: replayed so
     runs.clear()
     demo._train_models(tmp_path / "old", tmp_path / "data", [], False, {},

@@ -72,7 +72,7 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
     # no voting after the alignment (it averages the aligned boxes; tested on its own): each
     # aligned detection below is then one of the stereo model's, moved
     # the demo's own plan, replayed at a toy size: a base mono model of 60 iterations, then mono
-    # and TLNet 40 each from its weights
+    # 40 from its weights and TLNet 40 from mono's
     args = ["demo", "--out", str(out), "--frames", "6", "--iterations", "60,40", "--no-progress"] + \
         sum((["--set", s] for s in TOY + ["model.align.vote_iou=0"]), [])
     assert main(args) == 0
@@ -91,8 +91,9 @@ def test_demo_writes_report_and_reuses_steps(tmp_path, capsys):
         assert (out / mode / "final.pt").exists()
         assert_learned(out / mode, out / "data")
         init = json.loads((out / mode / "provenance.json").read_text())["runs"][0]["init"]
-        # every tensor of the base mono model fits TLNet too (the fusion adds no parameter)
-        assert init["checkpoint"] == str(out / "base" / "final.pt") and init["copied"] == init["of"] > 0
+        # every tensor of a mono model fits TLNet too (the fusion adds no parameter)
+        start = {"mono": "base", "stereo": "mono"}[mode]
+        assert init["checkpoint"] == str(out / start / "final.pt") and init["copied"] == init["of"] > 0
     # the stereo model once more with the depth alignment: each of its detections is one of the
     # stereo model's, slid along the left ray (its bottom centre projects to the same left pixel),
     # perhaps turned, with its size and a score at most its score there to the power 1 - w

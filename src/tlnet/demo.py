@@ -5,8 +5,8 @@ Everything lands in one folder (default ``runs/demo``)::
     data/                 the synthetic dataset (KITTI layout)
     plan.json             the schedule: measured on this machine, or replayed (--iterations)
     base/                 the first training: a mono model (final.pt)
-    mono/, stereo/        mono and TLNet, each continued from base's weights (final.pt), val
-                          results, eval.json
+    mono/                 mono continued from base's weights (final.pt), val results, eval.json
+    stereo/               TLNet continued from mono's weights (final.pt), val results, eval.json
     stereo_align/         the stereo model's val results and eval.json with the stereo depth
                           alignment on (tlnet.model.alignment; beyond the paper, no training)
     report.md             paper-style tables, curves and pictures
@@ -32,21 +32,23 @@ MODES = ("mono", "stereo")
 ROWS = {"mono": ("mono", ()), "stereo": ("stereo", ()),
         "stereo_align": ("stereo", ("model.stereo_align=true",))}
 PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
-# The trainings: a mono model first (`base`, the preset's staged schedule), then mono and TLNet
-# each continue from its weights (`tlnet train --init`) for FINE_SHARE times its iterations,
-# in FINE_PROPORTIONS. The two rows then differ only in what the second image adds. Over three
-# seeds each, against both trained from scratch in the same time this lifts the aligned row's
-# AP_3D@0.3 by 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5 by 6.
-# They skip the objectness-only stage (the objectness reads the left image alone in both) and
-# the RPN-only one (base trained the RPN; joint training adapts TLNet's to the fused crops):
+# The trainings: a mono model first (`base`, the preset's staged schedule), then mono continues
+# from its weights and TLNet from mono's (`tlnet train --init`: INIT_FROM), each for FINE_SHARE
+# times base's iterations, in FINE_PROPORTIONS. The TLNet row is thus the mono row's model with
+# the right image added and trained on: against TLNet continued from base like mono (three
+# seeds, the same plan and time), AP_3D@0.5 moderate R11 3.90 -> 10+ (docs/results.md, "The
+# demo"). Against both trained from scratch in the same time the warm start lifts the aligned
+# row's AP_3D@0.3 by 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5
+# by 6. They skip the objectness-only stage (the objectness reads the left image alone in both)
+# and the RPN-only one (base trained the RPN; joint training adapts TLNet's to the fused crops):
 # against 0:1:4:1 in the same time (three seeds), mono 2.76 -> 5.10 and TLNet 4.13 -> 6.79
-# AP_3D@0.5, the aligned row within its spread (docs/results.md, "The demo"). Under a time
-# budget, the runs continued from the base model are sized again once it is trained
-# (:func:`replan_fine`), from its logged steps: a few steps' probe misjudges a long
-# training's by up to a third.
+# AP_3D@0.5, the aligned row within its spread. Under a time budget, the runs continued from the
+# base model are sized again once it is trained (:func:`replan_fine`), from its logged steps: a
+# few steps' probe misjudges a long training's by up to a third.
 FINE_SHARE = 1.0
 FINE_PROPORTIONS = (0, 0, 5, 1)
-TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode
+TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode, in training order
+INIT_FROM = {"mono": "base", "stereo": "mono"}  # run -> the run whose final weights it starts from
 # TLNet's step against mono's when the runs after base are sized: the backbone and the crops run
 # on both images and the heads once, so about twice at most. The demo's runs took 1.43-1.77x;
 # a few steps' probe said 1.08-2.1x, and a plan from its 1.08 would have run an fp32 demo for
@@ -115,8 +117,8 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
     lines = plan_lines(plan)
     if "minutes" in plan and "fine_iterations" not in plan and "base" in plan["stage_iters"]:
         # sized again once base is trained (_train_models): only base's figure is final
-        lines = lines[:1] + [f"mono, stereo: about {sum(plan['stage_iters']['mono']):,} iterations each, from base; "
-                             "sized again once it is trained"]
+        lines = lines[:1] + [f"mono (from base), stereo (from mono): about {sum(plan['stage_iters']['mono']):,} "
+                             "iterations each; sized again once base is trained"]
     for line in lines:
         print(f"demo plan: {line}", flush=True)
     return plan
@@ -124,11 +126,12 @@ def _schedule(out: Path, data: Path, seed: int, overrides, minutes, iterations, 
 
 def plan_lines(plan: dict) -> list:
     """What a plan trains, one line a run, e.g. 'stereo: 434 iterations (0,72,290,72) at
-    3.5 it/s, from base'."""
+    3.5 it/s, from mono'."""
     lines = plan.get("lines") or [f"{m}: {sum(s):,} iterations ({','.join(map(str, s))})"
                                   for m, s in plan["stage_iters"].items()]
     warm = "base" in plan["stage_iters"]
-    return [line + (", from base" if warm and not line.startswith("base") else "") for line in lines]
+    return [line + next((f", from {INIT_FROM[r]}" for r in INIT_FROM if warm and line.startswith(f"{r}:")), "")
+            for line in lines]
 
 
 def stage_plan(iterations: int, proportions, fine_iterations: int | None = None) -> dict:
@@ -227,8 +230,8 @@ def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict
     demo's ``seed`` (so that a demo's seeds 0, 1, 2 are three seeds of data and training
     alike; an explicit ``--set train.seed`` wins); adds the seconds of each training done to
     ``timing``. ``plan``: the schedule of each run (:func:`_schedule`), also written to
-    OUT/RUN/plan.json. A plan with a ``base`` run trains it first and starts mono and TLNet
-    from its weights (:data:`TRAININGS`); one without (recorded before, or None under an
+    OUT/RUN/plan.json. A plan with a ``base`` run trains it first, starts mono from its weights
+    and TLNet from mono's (:data:`INIT_FROM`); one without (recorded before, or None under an
     explicit ``train.stage_iters``) trains mono and TLNet from scratch. A measured plan
     (``minutes``) whose base model this call trained is sized again before mono and TLNet
     (:func:`replan_fine`, from the demo's start ``t0``); returns the plan as trained."""
@@ -253,7 +256,7 @@ def _train_models(out: Path, data: Path, overrides, progress: bool, timing: dict
                 run_dir.mkdir(parents=True, exist_ok=True)
                 budget.write_plan(run_dir / "plan.json", {**plan, "stage_iters": {run: plan["stage_iters"][run]}})
             resume = (run_dir / "last.pt").exists()
-            init = out / "base" / "final.pt" if "base" in runs and run != "base" and not resume else None
+            init = out / INIT_FROM[run] / "final.pt" if "base" in runs and run != "base" and not resume else None
             train(cfg, data, "train", run_dir, resume=resume, progress=progress, init=init)
             timing[f"train_{run}_s"] = round(time.time() - t, 1)
     return plan
@@ -352,8 +355,9 @@ def _report_lines(out: Path, frames: int, seed: int, results: dict, pictures: li
     if plan is not None:
         how = (f"sized to end the demo within {plan['minutes']:g} minutes on this machine" if "minutes" in plan
                else f"{plan['iterations']} iterations of the first model, as asked")
-        warm = (" A mono model is trained first (`base/`); mono and stereo then each continue from its "
-                "weights for the same iterations, so that the rows differ only in the second image."
+        warm = (" A mono model is trained first (`base/`); mono continues from its weights, then TLNet "
+                "from mono's for the same iterations: the stereo row is the mono row's model with the right "
+                "image added and trained on."
                 if "base" in plan["stage_iters"] else "")
         schedule = [f"Schedule ({how}; recorded in plan.json, replayed by `tlnet demo {replay_command(plan)}`): "
                     + "; ".join(plan_lines(plan)) + "." + warm, ""]
