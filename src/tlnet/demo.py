@@ -36,7 +36,7 @@ PICTURE_MIN_SCORE = 0.3  # predictions drawn in the pictures (all are evaluated)
 # from its weights and TLNet from mono's (`tlnet train --init`: INIT_FROM), each for FINE_SHARE
 # times base's iterations, in FINE_PROPORTIONS. The TLNet row is thus the mono row's model with
 # the right image added and trained on: against TLNet continued from base like mono (three
-# seeds, the same plan and time), AP_3D@0.5 moderate R11 3.90 -> 10+ (docs/results.md, "The
+# seeds, the same plan and time), AP_3D@0.5 moderate R11 3.90 -> 9.14 (docs/results.md, "The
 # demo"). Against both trained from scratch in the same time the warm start lifts the aligned
 # row's AP_3D@0.3 by 8 and its AP_2D@0.7 by 12, and a FINE_SHARE of 1 against 0.5 its AP_3D@0.5
 # by 6. They skip the objectness-only stage (the objectness reads the left image alone in both)
