@@ -129,15 +129,16 @@ def test_the_demo_continues_mono_from_a_base_model_and_tlnet_from_mono_unless_an
                        plan={"iterations": 16, "stage_iters": {"mono": (2, 3, 9, 2), "stereo": (2, 3, 9, 2)}})
     assert [(r, init) for r, _, _, init in runs] == [("mono", None), ("stereo", None)]
     # the budget: the base's iterations and FINE_SHARE times as many of mono's and TLNet's
-    # (TLNet's steps twice as dear as mono's) fill it
-    monkeypatch.setattr(budget, "probe_seconds", lambda cfg, *a, **k: [2.0] * 4 if cfg.model.mode == "stereo"
-                        else [1.0] * 4)
+    # (TLNet's steps 1.75 times mono's, whatever a probe of TLNet would say: it is not run) fill it
+    probed = []
+    monkeypatch.setattr(budget, "probe_seconds", lambda cfg, *a, **k: probed.append(cfg.model.mode) or [1.0] * 4)
     monkeypatch.setattr(budget, "probe_inference_seconds", lambda *a, **k: 0.0)
     (tmp_path / "data" / "ImageSets").mkdir(parents=True)
     (tmp_path / "data" / "ImageSets" / "val.txt").write_text("000000\n")
     planned = demo.plan_schedule(tmp_path, tmp_path / "data", 0, [], 10.0, time.time())
-    # 0.95 x (600 s - 20 s for the report) / (1 s + share x 1 s + share x 2 s) per base iteration
-    base = int(0.95 * 580 / (1.0 + 3.0 * demo.FINE_SHARE))
+    assert probed == ["mono"] and planned["stage_seconds"]["stereo"] == [1.75] * 4
+    # 0.95 x (600 s - 20 s for the report) / (1 s + share x 1 s + share x 1.75 s) per base iteration
+    base = int(0.95 * 580 / (1.0 + 2.75 * demo.FINE_SHARE))
     assert sum(planned["stage_iters"]["base"]) == base > 40
     assert planned["stage_iters"] == demo.stage_plan(base, DEMO)
     assert sum(planned["stage_iters"]["stereo"]) == sum(planned["stage_iters"]["mono"]) == round(demo.FINE_SHARE * base)
@@ -155,7 +156,7 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
 
     def probe(cfg, *a, init=None, **k):  # trained steps (from the base's weights) cost half the untrained ones
         probes.append((cfg.model.mode, init))
-        return [(2.0 if cfg.model.mode == "stereo" else 1.0) * (0.5 if init else 1.0)] * 4
+        return [0.5 if init else 1.0] * 4
 
     monkeypatch.setattr(budget, "probe_seconds", probe)
     plan = {"minutes": 10.0, "rest_seconds": 20.0, "stage_iters": demo.stage_plan(100, DEMO), "lines": ["base: x"]}
@@ -173,12 +174,12 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
     new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=plan, t0=t0)
     base = tmp_path / "base" / "final.pt"
     assert probes == []
-    # mono's logged 0.25 s and TLNet's twice that (demo.STEREO_STEP_COST): 0.95 x (600 - 100 -
-    # 20 s) over 0.25 + 0.5 s an iteration of the two, 608 each (to the second, since the test's
-    # own time counts against the budget)
+    # mono's logged 0.25 s and TLNet's 1.75 times that (demo.STEREO_STEP_COST): 0.92 x (600 -
+    # 100 - 20 s) (demo.FINE_MARGIN) over 0.25 + 0.4375 s an iteration of the two, 642 each (to
+    # the second, since the test's own time counts against the budget)
     fine = new["fine_iterations"]
-    assert demo.STEREO_STEP_COST == 2.0 and new["fine_stage_seconds"]["stereo"] == [0.5] * 4
-    assert 600 <= fine <= 608 and new["stage_iters"]["mono"] == new["stage_iters"]["stereo"]
+    assert demo.STEREO_STEP_COST == 1.75 and demo.FINE_MARGIN == 0.92 and new["fine_stage_seconds"]["stereo"] == [0.4375] * 4
+    assert 635 <= fine <= 642 and new["stage_iters"]["mono"] == new["stage_iters"]["stereo"]
     assert sum(new["stage_iters"]["mono"]) == fine and new["stage_iters"]["base"] == plan["stage_iters"]["base"]
     assert runs == [("mono", new["stage_iters"]["mono"]), ("stereo", new["stage_iters"]["stereo"])]
     assert budget.read_plan(tmp_path / "plan.json")["fine_iterations"] == fine
@@ -190,13 +191,13 @@ def test_a_measured_demo_sizes_mono_and_tlnet_again_once_the_base_model_is_train
     replayed = {"iterations": 100, "stage_iters": demo.stage_plan(100, DEMO, 250)}
     assert demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=replayed, t0=t0) is replayed
     assert probes == [] and sum(replayed["stage_iters"]["stereo"]) == 250
-    # a base without a log: mono probed from its weights (0.5 s), TLNet twice that; a plan
-    # recorded without its rest sets a minute aside: 0.95 x (600 - 100 - 60 s) / 1.5 s, 278 each
+    # a base without a log: mono probed from its weights (0.5 s), TLNet 1.75 times that; a plan
+    # recorded without its rest sets a minute aside: 0.92 x (600 - 100 - 60 s) / 1.375 s, 294 each
     (tmp_path / "base" / "metrics.csv").unlink()
     (tmp_path / "plan.json").unlink()
     older = {k: v for k, v in plan.items() if k != "rest_seconds"}
     new = demo._train_models(tmp_path, tmp_path / "data", [], False, timing, plan=older, t0=t0)
-    assert probes == [("mono", base)] and 274 <= new["fine_iterations"] <= 278
+    assert probes == [("mono", base)] and 289 <= new["fine_iterations"] <= 294
 
 
 def test_demo_iterations_take_n_or_n_comma_m(tmp_path, capsys):

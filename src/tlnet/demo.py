@@ -49,11 +49,12 @@ FINE_SHARE = 1.0
 FINE_PROPORTIONS = (0, 0, 5, 1)
 TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -> mode, in training order
 INIT_FROM = {"mono": "base", "stereo": "mono"}  # run -> the run whose final weights it starts from
-# TLNet's step against mono's when the runs after base are sized: the backbone and the crops run
-# on both images and the heads once, so about twice at most. The demo's runs took 1.43-1.77x;
-# a few steps' probe said 1.08-2.1x, and a plan from its 1.08 would have run an fp32 demo for
-# 12.7 minutes (Zen 5; docs/results.md, "The demo"). The bound keeps the demo within budget.
-STEREO_STEP_COST = 2.0
+# TLNet's step against mono's, wherever the demo sizes a TLNet run: the backbone and the crops
+# run on both images and the heads once, so about twice at most. The demo's runs, alone on the
+# Zen 5, took 1.26-1.66x (bf16 and fp32). A few steps' probe of TLNet is not used: it said
+# 1.08-2.2x, adding its noise to mono's probe's (docs/results.md, "The demo").
+STEREO_STEP_COST = 1.75
+FINE_MARGIN = 0.92  # the share of the time left that the runs after base are sized to
 
 
 def run_demo(out="runs/demo", frames: int = 240, seed: int = 0, force: bool = False, progress: bool = True,
@@ -156,8 +157,9 @@ def replay_command(plan: dict) -> str:
 
 
 def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t0: float) -> dict:
-    """A schedule that ends the whole demo within ``minutes`` of ``t0`` on this machine: each
-    mode's training steps (:func:`tlnet.budget.probe_seconds`) and each row's inference
+    """A schedule that ends the whole demo within ``minutes`` of ``t0`` on this machine: mono's
+    training steps (:func:`tlnet.budget.probe_seconds`; TLNet's :data:`STEREO_STEP_COST` times
+    those) and each row's inference
     (:func:`tlnet.budget.probe_inference_seconds`) are measured, and the time left after the
     inference, the pictures and a margin goes to the trainings of :func:`stage_plan`."""
     from . import budget
@@ -166,7 +168,8 @@ def plan_schedule(out: Path, data: Path, seed: int, overrides, minutes: float, t
 
     cfgs = {m: make_config("demo", [f"train.seed={seed}", *overrides], mode=m) for m in MODES}
     proportions = tuple(cfgs["stereo"].train.stage_iters)
-    stage_seconds = {m: budget.probe_seconds(c, data, "train") for m, c in cfgs.items()}
+    mono = budget.probe_seconds(cfgs["mono"], data, "train")
+    stage_seconds = {"mono": mono, "stereo": [STEREO_STEP_COST * x for x in mono]}
     n_val = len(read_split(data / "ImageSets" / "val.txt"))
     per_frame = {row: budget.probe_inference_seconds(cfgs[mode], data, "val", settings=settings)
                  for row, (mode, settings) in ROWS.items()}
@@ -206,7 +209,9 @@ def replan_fine(out: Path, data: Path, seed: int, overrides, plan: dict, t0: flo
     # a plan recorded before the second sizing has no rest: a minute, about the demo's inference
     left = plan["minutes"] * 60.0 - (time.time() - t0) - plan.get("rest_seconds", 60.0)
     per_iteration = [budget.seconds_per_iteration(seconds[m], FINE_PROPORTIONS) for m in MODES]
-    fine = budget.plan_total(0.95 * left, per_iteration)
+    # the margin: the runs' steps came out up to 14 % dearer than the base's logged ones, and a
+    # 0.95 plan ended a Zen 5 demo at 10 min 04 s
+    fine = budget.plan_total(FINE_MARGIN * left, per_iteration)
     stages = budget.split_schedule(fine, FINE_PROPORTIONS)
     lines = [line for line in plan.get("lines", []) if line.startswith("base")]
     lines += [budget.plan_line(m, stages, seconds[m], FINE_PROPORTIONS) + f" (sized after base, {left:.0f} s left)"
