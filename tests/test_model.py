@@ -402,3 +402,37 @@ def test_training_proposals_run_the_rpn_as_at_inference(scene):
     with torch.no_grad():
         logits, deltas = model.run_head(model.rpn, model.roi_features(rpn_map, None, inp, "rpn", rois))
     np.testing.assert_array_equal(a, proposals(anchors, logits, deltas, cfg.model, labels)[0])
+
+
+def test_the_weight_average_is_final_pt_and_resumes_exactly(scene, tmp_path):
+    from tlnet.training import WeightAverage
+
+    # the update, by hand: decay min(0.5, (1 + n) / (10 + n)) = 2/11 at the first update
+    net = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        net.weight.fill_(1.0)
+        net.bias.fill_(0.0)
+    avg = WeightAverage(net, 0.5)
+    with torch.no_grad():
+        net.weight.fill_(12.0)
+    avg.update(net)
+    torch.testing.assert_close(avg.weights["weight"], torch.full((1, 2), 2 / 11 * 1.0 + 9 / 11 * 12.0))
+    torch.testing.assert_close(avg.averaged_state(net)["bias"], torch.zeros(1))
+    for _ in range(20):  # past the warm-up the decay is 0.5
+        avg.update(net)
+    assert avg.updates == 21 and abs(float(avg.weights["weight"][0, 0]) - 12.0) < 1e-4
+
+    over = ["train.stage_iters=2,2,2,2", "train.checkpoint_every=100", "train.ema=0.9"]
+    cfg = make_config("tiny", over, mode="stereo")
+    train(cfg, scene, "train", tmp_path / "a", progress=False, max_iterations=5)
+    train(cfg, scene, "train", tmp_path / "a", resume=True, progress=False)
+    train(make_config("tiny", over, mode="stereo"), scene, "train", tmp_path / "b", progress=False)
+    a, b = (load_checkpoint_file(tmp_path / r / "final.pt") for r in "ab")
+    last = load_checkpoint_file(tmp_path / "b" / "last.pt")
+    assert last["weight_average"]["updates"] == 8 and "weight_average" not in a
+    moved = 0
+    for k in b["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], msg=k)  # the resumed average is the same
+        torch.testing.assert_close(b["model"][k], last["weight_average"]["weights"][k], msg=k)
+        moved += not torch.equal(b["model"][k], last["model"][k])
+    assert moved > 0  # final.pt holds the average, last.pt the last step's weights

@@ -17,6 +17,8 @@ A checkpoint (format ``tlnet-checkpoint-2``) is a dict saved with :func:`torch.s
                     precision, command, wall time (tlnet.provenance); absent in older files
     extra           small dict of numbers and strings (precision, skipped fp16 steps)
     grad_scaler     the GradScaler's state dict (numbers) or None
+    weight_average  (runs with train.ema) {"updates": int, "weights": name -> float32 tensor}:
+                    the running average, so that a resumed run continues it; absent else
 
 Safety: a ``.pt`` file is a pickle, and an ordinary ``torch.load`` runs whatever code a
 pickled object names. Checkpoints are downloaded and shared, so they are read with
@@ -114,7 +116,7 @@ def _cuda_count() -> int:
 # ------------------------------------------------------------------ writing
 
 def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=None, scaler=None,
-                    rank_rng=None, provenance=None) -> None:
+                    rank_rng=None, provenance=None, weight_average=None) -> None:
     """Write a checkpoint (layout in the module docstring) atomically: a crash leaves the
     previous file. Weights are float32 whatever ``train.precision`` (autocast never changes
     the stored parameters).
@@ -140,6 +142,8 @@ def save_checkpoint(path, model, optimizer, cfg: Config, iteration: int, extra=N
         state["rank_rng"] = [t.clone() for t in rank_rng]
     if provenance is not None:
         state["provenance"] = dict(provenance)
+    if weight_average is not None:  # train.ema: {"updates": n, "weights": {name: tensor}}, for --resume
+        state["weight_average"] = weight_average
     _check_plain(state, "checkpoint")
     with atomic_path(path) as tmp:
         torch.save(state, tmp)

@@ -218,6 +218,9 @@ class TrainConfig:
     # under torchrun a step takes batch_size frames on each of the K processes. stage_iters
     # counts steps, and lr is not scaled by the batch (README, "Several frames per step")
     batch_size: int = 1
+    # decay of an exponential moving average of the weights, which final.pt then holds (0: none,
+    # final.pt the last step's weights, as the paper)
+    ema: float = 0.0
 
 
 @dataclass(slots=True)
@@ -325,6 +328,10 @@ def _demo() -> Config:
     c.model.align.range = 3.0
     c.train.stage_iters = (100, 200, 500, 100)
     c.train.checkpoint_every = 200
+    # each run's final.pt the average of its last few hundred steps (a horizon of about 200):
+    # three demo seeds at one plan, AP_3D@0.5 mono 5.59 -> 6.11, TLNet 6.12 -> 8.50, aligned
+    # 28.84 -> 31.35, and R40 higher on every row (docs/results.md, "The demo")
+    c.train.ema = 0.995
     return c
 
 
@@ -634,6 +641,7 @@ TRAIN_RULES = {
     "channels_last": _FLAG,
     "workers": _integer(0, " (0: frames load in the training step)"),
     "batch_size": _integer(1, " (frames per step and process)"),
+    "ema": _between(0, 1, below_hi=True, note=" (0: no average)"),
 }
 
 RULES = {**{f"model.{k}": r for k, r in MODEL_RULES.items()}, **{f"train.{k}": r for k, r in TRAIN_RULES.items()}}

@@ -273,6 +273,38 @@ def train(cfg: Config, data_root, split: str, out_dir, resume: bool = False, val
         distributed.teardown(ctx)
 
 
+class WeightAverage:
+    """An exponential moving average of a model's floating-point weights (``train.ema``),
+    updated after every optimiser step; the run's final.pt holds it. Why: a short run's last
+    step lands anywhere in the noise of its last few hundred steps, and the average does not.
+    The decay warms up as (1 + n) / (10 + n) over the first updates n, so that a run started
+    from another model's weights soon forgets them. Other tensors are the model's own."""
+
+    def __init__(self, model, decay: float, state: dict | None = None):
+        self.decay = float(decay)
+        self.updates = int(state["updates"]) if state else 0
+        own = model.state_dict()
+        self.weights = ({k: v.detach().clone() for k, v in state["weights"].items()} if state else
+                        {k: v.detach().float().clone() for k, v in own.items() if v.is_floating_point()})
+        if set(self.weights) != {k for k, v in own.items() if v.is_floating_point()}:
+            raise ValueError("the weight average does not hold this model's weights")
+
+    @torch.no_grad()
+    def update(self, model) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for k, v in model.state_dict().items():
+            if k in self.weights:
+                self.weights[k].mul_(d).add_(v.detach().float(), alpha=1.0 - d)
+
+    def state(self) -> dict:
+        return {"updates": self.updates, "weights": self.weights}
+
+    def averaged_state(self, model) -> dict:
+        """``model``'s state_dict with the averaged weights in place of its own."""
+        return {k: self.weights[k].to(v.dtype) if k in self.weights else v for k, v in model.state_dict().items()}
+
+
 def _frame_rng(seed: int, iteration: int, place: int, global_batch: int) -> np.random.Generator:
     """The generator of one frame's random draws in a step: keyed by its place in the step's
     global batch (one frame per step keeps the key of earlier versions, so their runs repeat)."""
@@ -301,6 +333,7 @@ class _Run:
     stop: int  # iteration this call stops at
     global_batch: int  # frames per step over all ranks
     skipped: int  # fp16 steps skipped
+    average: WeightAverage | None = None  # train.ema
     streak: int = 0  # consecutive skipped steps
     smoothed: dict = field(default_factory=dict)
     val_rows: list = field(default_factory=list)
@@ -333,8 +366,16 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
     stop = total if max_iterations is None else min(total, start + max_iterations)
     model.train()
     skipped = int((state.get("extra") or {}).get("skipped_steps", 0)) if state is not None else 0
+    average = None
+    if cfg.train.ema > 0:
+        saved = state.get("weight_average") if state is not None else None
+        try:
+            average = WeightAverage(model, cfg.train.ema, saved)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise TLNetError(f"the checkpoint's weight average does not fit this model ({type(exc).__name__})",
+                             out / "last.pt") from None
     run = _Run(cfg, ctx, device, out, data_root, val_split, model, net, optimizer, scaler, record, clock, total,
-               stop, ctx.world * cfg.train.batch_size, skipped)
+               stop, ctx.world * cfg.train.batch_size, skipped, average)
     t0 = time.time()
     bar = tqdm(range(start, stop), initial=start, total=total, desc=f"train {cfg.model.mode}", unit="it",
                disable=not (progress and main), dynamic_ncols=True)
@@ -489,6 +530,8 @@ def _step(run: _Run, it: int, batch: list) -> tuple:
         raise TLNetError(f"loss became {sum(step_losses.values())} at iteration {it} (frames "
                          f"{', '.join(f.frame_id for f in frames)}); lower train.lr or check the data", run.out)
     _optimise(run, loss)
+    if run.average is not None:
+        run.average.update(run.model)
     for k, v in step_losses.items():
         run.smoothed[k] = 0.9 * run.smoothed.get(k, v) + 0.1 * v
     return stage, step_losses
@@ -530,7 +573,7 @@ def _after_step(run: _Run, done: int, stage: int, step_losses: dict, bar, t0: fl
                                            "precision": model.precision, "skipped_steps": run.skipped})
     if done % cfg.train.checkpoint_every == 0 or done == run.stop:
         _checkpoint(run.out / "last.pt", model, run.optimizer, cfg, done, run.scaler, run.skipped, run.ctx,
-                    run.device, run.record, run.clock)
+                    run.device, run.record, run.clock, run.average)
     if (run.val_split and cfg.train.val_every and done % cfg.train.val_every == 0 and done < run.total
             and stage >= 3):
         if run.ctx.main:
@@ -542,6 +585,8 @@ def _after_step(run: _Run, done: int, stage: int, step_losses: dict, bar, t0: fl
 def _finish(run: _Run) -> None:
     """At the end of the schedule: RUN/final.pt and the last validation."""
     if run.stop == run.total:
+        if run.average is not None:  # final.pt, and the last validation, are the averaged weights
+            run.model.load_state_dict(run.average.averaged_state(run.model))
         _checkpoint(run.out / "final.pt", run.model, run.optimizer, run.cfg, run.total, run.scaler, run.skipped,
                     run.ctx, run.device, run.record, run.clock)
         if run.val_split and run.ctx.main:
@@ -550,16 +595,17 @@ def _finish(run: _Run) -> None:
 
 
 def _checkpoint(path: Path, model, optimizer, cfg: Config, iteration: int, scaler, skipped: int, ctx,
-                device, record: dict, clock: float) -> None:
-    """Rank 0 writes the checkpoint (with every rank's RNG state under torchrun, and the
-    run's provenance record, brought up to date) and RUN/provenance.json; all ranks take
-    part in gathering the RNG states."""
+                device, record: dict, clock: float, average: WeightAverage | None = None) -> None:
+    """Rank 0 writes the checkpoint (with every rank's RNG state under torchrun, the weight
+    average, and the run's provenance record, brought up to date) and RUN/provenance.json;
+    all ranks take part in gathering the RNG states."""
     rank_rng = distributed.gather_rng(ctx, device) if ctx.distributed else None
     if ctx.main:
         record.update(iterations_to=int(iteration), wall_s=round(time.time() - clock, 1))
         save_checkpoint(path, model, optimizer, cfg, iteration, scaler=scaler, rank_rng=rank_rng,
                         extra={"precision": model.precision, "skipped_steps": skipped, "world_size": ctx.world,
-                               "batch_size": cfg.train.batch_size}, provenance=record)
+                               "batch_size": cfg.train.batch_size}, provenance=record,
+                        weight_average=average.state() if average is not None else None)
         provenance.append_run(path.parent, record)
 
 
