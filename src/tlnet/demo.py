@@ -51,7 +51,7 @@ TRAININGS = {"base": "mono", "mono": "mono", "stereo": "stereo"}  # run folder -
 INIT_FROM = {"mono": "base", "stereo": "mono"}  # run -> the run whose final weights it starts from
 # TLNet's step against mono's, wherever the demo sizes a TLNet run: the backbone and the crops
 # run on both images and the heads once, so about twice at most. The demo's runs, alone on the
-# Zen 5, took 1.26-1.66x (bf16 and fp32). A few steps' probe of TLNet is not used: it said
+# Zen 5, took 1.20-1.66x (bf16 and fp32). A few steps' probe of TLNet is not used: it said
 # 1.08-2.2x, adding its noise to mono's probe's (docs/results.md, "The demo").
 STEREO_STEP_COST = 1.75
 FINE_MARGIN = 0.92  # the share of the time left that the runs after base are sized to
