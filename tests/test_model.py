@@ -436,3 +436,16 @@ def test_the_weight_average_is_final_pt_and_resumes_exactly(scene, tmp_path):
         torch.testing.assert_close(b["model"][k], last["weight_average"]["weights"][k], msg=k)
         moved += not torch.equal(b["model"][k], last["model"][k])
     assert moved > 0  # final.pt holds the average, last.pt the last step's weights
+    # a saved average that does not fit the model is one line naming last.pt, before any step
+    from tlnet.errors import TLNetError
+
+    train(make_config("tiny", over, mode="stereo"), scene, "train", tmp_path / "c", progress=False, max_iterations=3)
+    state = torch.load(tmp_path / "c" / "last.pt", weights_only=True)
+    key = next(iter(state["weight_average"]["weights"]))
+    state["weight_average"]["weights"][key] = torch.zeros(2, *state["weight_average"]["weights"][key].shape)
+    torch.save(state, tmp_path / "c" / "last.pt")
+    with pytest.raises(TLNetError, match="weight average does not fit") as err:
+        train(cfg, scene, "train", tmp_path / "c", resume=True, progress=False)
+    assert "last.pt" in str(err.value)
+    with pytest.raises(ValueError):
+        WeightAverage(net, 0.5, {"updates": -1, "weights": avg.weights})

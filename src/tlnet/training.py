@@ -282,12 +282,16 @@ class WeightAverage:
 
     def __init__(self, model, decay: float, state: dict | None = None):
         self.decay = float(decay)
-        self.updates = int(state["updates"]) if state else 0
-        own = model.state_dict()
-        self.weights = ({k: v.detach().clone() for k, v in state["weights"].items()} if state else
-                        {k: v.detach().float().clone() for k, v in own.items() if v.is_floating_point()})
-        if set(self.weights) != {k for k, v in own.items() if v.is_floating_point()}:
-            raise ValueError("the weight average does not hold this model's weights")
+        own = {k: v for k, v in model.state_dict().items() if v.is_floating_point()}
+        if state is None:
+            self.updates, saved = 0, own
+        else:
+            self.updates, saved = state["updates"], state["weights"]
+            if not isinstance(self.updates, int) or self.updates < 0 or not isinstance(saved, dict) or \
+                    set(saved) != set(own) or any(tuple(saved[k].shape) != tuple(v.shape) for k, v in own.items()):
+                raise ValueError("the weight average does not hold this model's weights")
+        # on the model's device (a checkpoint loads onto the CPU), float32 whatever the precision
+        self.weights = {k: saved[k].detach().to(device=v.device, dtype=torch.float32).clone() for k, v in own.items()}
 
     @torch.no_grad()
     def update(self, model) -> None:
@@ -369,6 +373,9 @@ def _train(cfg: Config, ctx, device, data_root, split, out: Path, state, val_spl
     average = None
     if cfg.train.ema > 0:
         saved = state.get("weight_average") if state is not None else None
+        if state is not None and saved is None and main:  # e.g. --set train.ema=D added on resume
+            print(f"notice: {out / 'last.pt'} holds no weight average; it starts from the resumed weights",
+                  flush=True)
         try:
             average = WeightAverage(model, cfg.train.ema, saved)
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
