@@ -795,18 +795,3 @@ def test_v2_object_counts_scale_the_street_s_draws():
 
     assert tally({"Car": 0.0}, "Car") == 0 < tally(None, "Car") < tally({"Car": 10.0}, "Car")
     assert tally({"Pedestrian": 2.1}, "Pedestrian") > 2 * tally(None, "Pedestrian") > 0
-
-
-def test_mix_takes_v1_for_even_frames_and_v2_for_odd_ones(tmp_path):
-    import json
-
-    out = tmp_path / "mix"
-    generate_dataset(out, 2, seed=4, width=W, height=H, workers=1, progress=False, contact_sheet=False, scenes="mix")
-    assert json.loads((out / "stats.json").read_text())["scenes"] == "mix"
-    ds = KittiDataset(out, "trainval", stereo=True)
-    for i, style in ((0, "v1"), (1, "v2")):
-        alone = render_frame(i, seed=4, width=W, height=H, scenes=style)
-        assert alone.scene.style == style
-        assert np.array_equal(ds[i].left, alone.left.image) and np.array_equal(ds[i].right, alone.right.image)
-    # the two halves really are two looks: frame 1 is not what v1 draws for it
-    assert not np.array_equal(ds[1].left, render_frame(1, seed=4, width=W, height=H, scenes="v1").left.image)

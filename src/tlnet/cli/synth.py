@@ -40,12 +40,11 @@ def register(sub) -> None:
                         "(tlnet calib writes them) unless --width and --height are given")
     p.add_argument("--camera-height", type=float, default=None, metavar="H",
                    help="with --calib: the rig's camera height above the road (metres, default KITTI's 1.65)")
-    p.add_argument("--scenes", choices=("v1", "v2", "mix"), default="v1",
+    p.add_argument("--scenes", choices=("v1", "v2"), default="v1",
                    help="scene style: v1 (default, the original scenes, unchanged) or v2 (streets as in KITTI: "
                         "cars parked in rows along the kerbs, near and border-cut cars, unlabelled occluders "
                         "(poles, trees, hedges, fences), varied car bodies and paints, bright skies, hard shadows "
-                        "and a camera with exposure clipping, a response curve, blur and sensor noise), or mix "
-                        "(the even frames v1, the odd ones v2, each that style's frame)")
+                        "and a camera with exposure clipping, a response curve, blur and sensor noise)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--force", action="store_true",
                    help="overwrite a non-empty --out (removes only files this command writes)")

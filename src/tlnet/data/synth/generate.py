@@ -35,7 +35,7 @@ from ...geometry import alpha_from_ry, project_box3d_to_2d
 from ..kitti import Objects, format_calib, format_plane, write_labels
 from .camera import KITTI_BASELINE, KITTI_HEIGHT, make_calib
 from .render import View, render_view
-from .scene import (COUNT_MEAN, DATASET_STYLES, KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, Scene,
+from .scene import (COUNT_MEAN, KITTI_PLANE_ERROR, KITTI_ROAD_GRADE, PLANE_ERROR_STREAM, SCENE_STYLES, Scene,
                     estimate_plane, sample_scene)
 from .street import sample_street_scene
 
@@ -159,13 +159,11 @@ def render_frame(index: int, seed: int = 0, width: int = 1242, height: int = 375
     for every baseline, and the
     plane estimate (``plane_error`` metres, ``plane_tilt_error`` degrees) is drawn from
     a stream of its own, so it changes only ``planes/``. ``scenes``: the scene style,
-    "v1" (:func:`sample_scene`, the default, unchanged), "v2"
-    (:func:`.street.sample_street_scene`) or "mix" (v1 for an even ``index``, v2 for an odd one).
+    "v1" (:func:`sample_scene`, the default, unchanged) or "v2"
+    (:func:`.street.sample_street_scene`).
     """
-    if scenes not in DATASET_STYLES:
-        raise TLNetError(f"--scenes must be one of {', '.join(DATASET_STYLES)}, got {scenes!r}")
-    if scenes == "mix":
-        scenes = "v1" if index % 2 == 0 else "v2"
+    if scenes not in SCENE_STYLES:
+        raise TLNetError(f"--scenes must be one of {', '.join(SCENE_STYLES)}, got {scenes!r}")
     calib = make_calib(width, height, baseline) if rig is None else rig_calib(rig, width, height)
     sampler = sample_scene if scenes == "v1" else sample_street_scene
     scene = sampler(frame_rng(seed, index), calib["P2"], width, height, road_grade=road_grade, counts=counts,
@@ -333,9 +331,9 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
         rig: render through a user's rectified cameras instead of KITTI's: {"P2", "P3"
             (3 x 4 for this width and height), "camera_height" (metres)} (see
             :func:`rig_calib`); ``baseline`` is then the rig's own.
-        scenes: scene style, "v1" (default: the original scenes, unchanged), "v2"
-            (:mod:`.street`: parked rows, occluders, HDR light and a camera response) or
-            "mix" (the even frames v1, the odd ones v2); recorded in stats.json.
+        scenes: scene style, "v1" (default: the original scenes, unchanged) or "v2"
+            (:mod:`.street`: parked rows, occluders, HDR light and a camera response);
+            recorded in stats.json.
 
     Returns:
         The statistics of :func:`summarise` plus ``seconds`` and ``frames_per_second``.
@@ -345,8 +343,8 @@ def generate_dataset(out, frames: int, seed: int = 0, val_fraction: float = 0.5,
     """
     workers = _check_arguments(frames, val_fraction, width, height, workers, road_grade, baseline, plane_error,
                                plane_tilt_error)
-    if scenes not in DATASET_STYLES:
-        raise TLNetError(f"--scenes must be one of {', '.join(DATASET_STYLES)}, got {scenes!r}")
+    if scenes not in SCENE_STYLES:
+        raise TLNetError(f"--scenes must be one of {', '.join(SCENE_STYLES)}, got {scenes!r}")
     counts = check_counts(counts)
     rig = _check_rig(rig, width, height)
     if rig is not None:

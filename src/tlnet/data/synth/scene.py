@@ -33,9 +33,6 @@ DEPTH_RANGE = {"Car": (3.0, 70.0), "Van": (3.0, 70.0), "Pedestrian": (3.0, 50.0)
 EMPTY_FRAME_P = 0.03  # extra frames with no objects at all (KITTI has a few)
 # "v1": the original scenes (bit-for-bit what they always were); "v2": street.sample_street_scene
 SCENE_STYLES = ("v1", "v2")
-# what a dataset may ask for: one style, or "mix": frame i is v1 when i is even and v2 when odd, so
-# that no renderer's look is the only one a model learns (each frame is that style's frame i)
-DATASET_STYLES = SCENE_STYLES + ("mix",)
 BEV_MARGIN = 0.3  # metres of free space kept around every footprint
 
 
